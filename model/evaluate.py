@@ -43,7 +43,9 @@ Metrics (model/metrics.py; positions in metres at 20 fps):
     maje_cm        mean absolute joint error against ground truth, cm
     velocity       per mode NS/SS/LS (causal modes of the clip's audio): mean ± std of the summed joint
                    speed, m/s (paper Table 1, Decision 19), always shown beside ground truth's
-    speed_ratio    mean summed joint speed while voice activity says speech / in silence
+    speed_ratio    mean summed joint speed while speaking (SS or LS) / while not speaking (NS), by the
+                   causal speaking modes of the clip's clean audio: the mode rule joins the short gaps
+                   between words into speech, so "silence" means a pause, not a stop consonant
     diversity_cm   mean joint distance between motions of two seeds (models only)
     beat_alignment kinematic beats vs audio onsets (Li et al. 2021), mean over kinematic beats
     semantics      gesture-semantics rate with its chance level (semantics_rate; null when the corpus
@@ -85,6 +87,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seeds", type=int, default=2, help="seeds per generated system (default 2; "
                                                              "diversity needs 2)")
     parser.add_argument("--max-clips", type=int, default=None, help="evaluate only the first N clips")
+    parser.add_argument("--tts", default="all", choices=("all", "espeak", "piper"),
+                        help="only the clips this speech engine spoke (corpus manifest; default all)")
+    parser.add_argument("--quick", action="store_true",
+                        help="only the default streaming system (with next-word prediction) beside the baselines")
     parser.add_argument("--offline-checkpoint", help="an offline-mask (paper) checkpoint to evaluate too")
     parser.add_argument("--extractor", help=f"FGD feature extractor file (default DATASET/{EXTRACTOR_FILE}; "
                                             "trained on the train split when missing or stale)")
@@ -401,7 +407,7 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
     from bodyformer.model import metrics as M
 
     fgd, maje, maje_w, div, div_w = [], [], [], [], []
-    feats, speeds, modes, speech_speed, silence_speed = [], [], [], [], []
+    feats, speeds, modes = [], [], []
     beat_sum = beat_n = 0.0
     for clip in clips:
         gt_pos, gt_feat, onsets = gt_cache[clip.name]
@@ -415,9 +421,6 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
             speed = M.summed_joint_speed(pos, FPS)
             speeds.append(speed)
             modes.append(clip.modes[:len(speed)])
-            n = min(len(speed), len(clip.vad))
-            speech_speed.append(speed[:n][clip.vad[:n]])
-            silence_speed.append(speed[:n][~clip.vad[:n]])
             beats = M.kinematic_beats(speed)
             beat_sum += M.beat_alignment(beats, onsets, FPS) * len(beats)
             beat_n += len(beats)
@@ -426,17 +429,12 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
                 div.append(M.diversity_cm(positions[i], positions[j]))
                 div_w.append(len(positions[i]))
     all_gt = np.concatenate([gt_cache[c.name][1] for c in clips])
-    sp = np.concatenate(speech_speed)
-    si = np.concatenate(silence_speed)
-    speech_mps = float(sp.mean()) if len(sp) else None
-    silence_mps = float(si.mean()) if len(si) else None
     return {
         "fgd": _mean(fgd),
         "fgd_pooled": frechet(np.concatenate(feats), all_gt),
         "maje_cm": _mean(maje, maje_w),
         "velocity": _finite(M.per_mode_speed(np.concatenate(speeds), np.concatenate(modes))),
-        "speed_ratio": {"speech_mps": speech_mps, "silence_mps": silence_mps,
-                        "ratio": speech_mps / silence_mps if speech_mps is not None and silence_mps else None},
+        "speed_ratio": M.speaking_speed_ratio(np.concatenate(speeds), np.concatenate(modes)),
         "diversity_cm": _mean(div, div_w),
         "beat_alignment": beat_sum / beat_n if beat_n else 0.0,
         "beats": int(beat_n),
@@ -500,7 +498,7 @@ def _extractor_for(dataset: Path, path: Path | None, skeleton: dict, decoder, st
 def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, seeds: int = 2,
              max_clips: int | None = None, offline_ckpt=None, extractor_path: Path | None = None,
              extractor_steps: int | None = None, progress: bool = True, jobs: int = 1,
-             condition: str = "clean", condition_seed: int = 0) -> dict:
+             condition: str = "clean", condition_seed: int = 0, tts: str = "all", quick: bool = False) -> dict:
     """Generate and score every system on the split; returns the result dict (see run/--json)."""
     from tqdm import tqdm
 
@@ -520,7 +518,7 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
 
     if condition not in CONDITIONS:
         raise UserError(f"--condition {condition!r} is not one of {', '.join(CONDITIONS)}")
-    files = list_clips(dataset, split)
+    files = clips_spoken_by(dataset, list_clips(dataset, split), tts)
     if max_clips is not None:
         files = files[:max_clips]
     if offline_ckpt is not None and offline_ckpt.config.mask != "offline":
@@ -529,6 +527,8 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
     if offline_ckpt is not None and offline_ckpt.skeleton["names"] != ckpt.skeleton["names"]:
         raise UserError("--offline-checkpoint has another skeleton than --checkpoint; train both on the same data")
     systems = streaming_systems(ckpt, lookahead_ms)
+    if quick:
+        systems = systems[:1]
     skeleton = ckpt.skeleton
     decoder = PoseDecoder(skeleton)
     extractor, extractor_info = _extractor_for(dataset, extractor_path, skeleton, decoder, extractor_steps,
@@ -587,7 +587,7 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
     for name in BASELINES:
         results[name]["diversity_cm"] = None
     return {
-        "data": str(dataset), "split": split, "clips": [c.name for c in clips],
+        "data": str(dataset), "split": split, "tts": tts, "clips": [c.name for c in clips],
         "audio_s": float(sum(len(c.audio) for c in clips) / 16000), "frames": int(sum(c.frames for c in clips)),
         "seeds": list(range(seeds)), "lookahead_ms": lookahead_ms,
         "condition": condition, "condition_seed": condition_seed, "mode_accuracy": mode_accuracy(clips),
@@ -597,6 +597,21 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
         "ground_truth_velocity": results["ground_truth"]["velocity"],
         "systems": results, "wall_s": time.monotonic() - t0,
     }
+
+
+def clips_spoken_by(dataset: Path, files: list, tts: str) -> list:
+    """The clips of ``files`` that the corpus manifest says ``tts`` spoke (all of them for "all"); a
+    manifest entry without "tts" is an espeak-ng clip (corpora from before Piper)."""
+    if tts == "all":
+        return files
+    manifest = Path(dataset) / "manifest.json"
+    if not manifest.is_file():
+        raise UserError(f"--tts {tts}: {dataset} has no manifest.json saying which engine spoke each clip")
+    engine = {c["name"]: c.get("tts", "espeak") for c in json.loads(manifest.read_text())["clips"]}
+    chosen = [f for f in files if engine.get(f.name) == tts]
+    if not chosen:
+        raise UserError(f"--tts {tts}: no clip of this split in {dataset} was spoken by {tts}")
+    return chosen
 
 
 def _unmatched_sources(dataset: Path, files: list, skeleton: dict) -> list[np.ndarray]:
@@ -627,7 +642,8 @@ def format_table(result: dict) -> str:
              f"checkpoint {result['checkpoint']}" + (f", offline {result['offline_checkpoint']}"
                                                       if result["offline_checkpoint"] else ""),
              f"data {result['data']}; FGD extractor {result['extractor']['path']}",
-             f"condition {result.get('condition', 'clean')}; NS/SS/LS frame accuracy of the heard modes "
+             f"condition {result.get('condition', 'clean')}, clips spoken by {result.get('tts', 'all')}; "
+             f"NS/SS/LS frame accuracy of the heard modes "
              f"{_fmt(None if result.get('mode_accuracy') is None else 100 * result['mode_accuracy'], '.1f')} %", ""]
     head = (f"{'system':<34}{'FGD':>9}{'FGDpool':>9}{'MAJE cm':>9}{'div cm':>8}{'beat':>7}{'sem':>7}"
             f"{'NS m/s':>13}{'SS m/s':>13}{'LS m/s':>13}{'sp/sil':>8}")
@@ -661,7 +677,8 @@ def run(args) -> int:
                       max_clips=args.max_clips, offline_ckpt=offline,
                       extractor_path=Path(args.extractor) if args.extractor else None,
                       extractor_steps=args.extractor_steps, progress=True, jobs=args.jobs,
-                      condition=args.condition, condition_seed=args.condition_seed)
+                      condition=args.condition, condition_seed=args.condition_seed, tts=args.tts,
+                      quick=args.quick)
     result = {"command": shlex.join(["bodyformer", *sys.argv[1:]]), **result}
     if args.json:
         print(json.dumps(result, indent=1))

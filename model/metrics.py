@@ -63,6 +63,18 @@ def per_mode_speed(speed: np.ndarray, modes: np.ndarray) -> dict:
     return out
 
 
+def speaking_speed_ratio(speed: np.ndarray, modes: np.ndarray) -> dict:
+    """Mean summed joint speed (m/s) while speaking (modes SS or LS) and while not (NS), and their
+    ratio: "lively while the voice speaks, calm in the pause". Speaking modes rather than raw voice
+    activity, so the short gaps between words count as speech, not as silence."""
+    n = min(len(speed), len(modes))
+    speed, modes = np.asarray(speed[:n]), np.asarray(modes[:n])
+    speech, silence = speed[modes > 0], speed[modes == 0]
+    s = float(speech.mean()) if len(speech) else None
+    q = float(silence.mean()) if len(silence) else None
+    return {"speech_mps": s, "silence_mps": q, "ratio": s / q if s is not None and q else None}
+
+
 def diversity_cm(pos_a_m: np.ndarray, pos_b_m: np.ndarray) -> float:
     n = min(len(pos_a_m), len(pos_b_m))
     return float(np.linalg.norm(pos_a_m[:n] - pos_b_m[:n], axis=-1).mean() * 100.0)

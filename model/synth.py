@@ -137,17 +137,13 @@ def write_output(path: Path, ckpt, poses: np.ndarray, modes: np.ndarray) -> None
     os.replace(tmp, path)
 
 
-def speed_ratio(ckpt, poses, vad) -> dict:
-    """Summed joint speed (m/s) while voice activity says speech vs in silence."""
-    from bodyformer.model.metrics import summed_joint_speed
+def speed_ratio(ckpt, poses, modes) -> dict:
+    """Summed joint speed (m/s) while speaking vs not (metrics.speaking_speed_ratio)."""
+    from bodyformer.model.metrics import speaking_speed_ratio, summed_joint_speed
     from bodyformer.model.pipeline import PoseDecoder
 
     speed = summed_joint_speed(PoseDecoder(ckpt.skeleton).clip(poses).positions_m())
-    n = min(len(speed), len(vad))
-    speech, silence = speed[:n][vad[:n]], speed[:n][~vad[:n]]
-    s = float(speech.mean()) if len(speech) else float("nan")
-    q = float(silence.mean()) if len(silence) else float("nan")
-    return {"speech_mps": s, "silence_mps": q, "ratio": s / q if q > 0 else float("nan")}
+    return speaking_speed_ratio(speed, modes)
 
 
 def run(args) -> int:
@@ -171,9 +167,10 @@ def run(args) -> int:
     write_output(out, ckpt, poses, modes)
     print(f"wrote {len(poses)} frames ({len(poses) / 20:.2f} s, {len(words)} words, {mask}) -> {out}")
     if args.stats:
-        r = speed_ratio(ckpt, poses, vad)
-        print(f"joint speed: speech {r['speech_mps']:.3f} m/s, silence {r['silence_mps']:.3f} m/s, "
-              f"ratio {r['ratio']:.2f}")
+        r = speed_ratio(ckpt, poses, modes)
+        fmt = lambda v: "-" if v is None else f"{v:.3f}"   # noqa: E731
+        print(f"joint speed: speaking {fmt(r['speech_mps'])} m/s, not speaking {fmt(r['silence_mps'])} m/s, "
+              f"ratio {fmt(r['ratio'])}")
     return 0
 
 

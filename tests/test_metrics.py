@@ -29,6 +29,15 @@ def test_summed_joint_speed_and_modes():
     assert stats["NS"]["mean"] == 1.0 and stats["SS"]["mean"] == 3.0 and stats["LS"]["frames"] == 2
 
 
+def test_speaking_speed_ratio_counts_short_and_long_speaking_as_speech():
+    speed = np.array([1.0, 1.0, 4.0, 4.0, 2.0, 2.0, 1.0, 9.0])
+    modes = np.array([0, 0, 1, 1, 2, 2, 0])                  # one frame shorter: the extra speed is cut
+    r = metrics.speaking_speed_ratio(speed, modes)
+    assert r["speech_mps"] == 3.0 and r["silence_mps"] == 1.0 and r["ratio"] == 3.0
+    only_speech = metrics.speaking_speed_ratio(speed[:4], np.array([1, 1, 2, 2]))
+    assert only_speech["silence_mps"] is None and only_speech["ratio"] is None
+
+
 def test_maje_and_diversity_in_cm():
     a = np.zeros((4, 3, 3))
     b = a.copy()

@@ -24,12 +24,18 @@ How a clip is made: sentences (short ones give short speaking, long ones long sp
 between them (some under 0.3 s, which join sentences into one speech segment; some of 2-4.5 s, which are
 not-speaking stretches); espeak-ng speaks them with the clip's voice and gives word times (``tts.py``);
 every semantic target (the lexicon words, taken in order at least 1 s apart: ``semantics.semantic_targets``)
-gets a gesture unit of its class whose stroke (speed peak) lands 0-0.2 s before the word's onset, further
-lexicon words get one when the body is free, other stressed words
-get beats (attenuated units; more and larger in long speaking, most of all once a segment has lasted
-2 s; lexicon units in short sentences are smaller); a unit that would run on into silence
-loses frames of its hold so that it is over soon after the speech; calm idle motion fills the rest
+gets a gesture unit of its class whose stroke (speed peak) lands 0-0.2 s before the word's onset (0-0.05 s
+on a segment's first half second), further lexicon words get one when the body is free, other stressed
+words get beats (attenuated units; more and larger in long speaking, most of all once a segment has
+lasted 2 s; lexicon units in short sentences are smaller); calm idle motion fills the rest
 (``compose.py``).
+
+Silence is kept calm, because a model can only learn to move more while someone speaks if the corpus
+does: a unit begins at most ``PREP_S`` before its speech segment (its preparation is cut, keeping at
+least ``MIN_RISE_S`` of rise), and one that would run on into silence loses frames of its hold, then of
+its end, so that it is over ``SETTLE_S`` after the speech (fading out over at least ``MIN_FADE_OUT_S``).
+Measured on the 120-clip corpus (docs/RESULTS.md): summed joint speed not speaking is about a third of
+that while speaking, where corpus version 1 (without these rules) had 0.6.
 """
 from __future__ import annotations
 
@@ -59,7 +65,13 @@ LONG_SPEECH_S = 2.0
 JOIN_GAP_S = 0.3      # pauses shorter than this join sentences into one speech segment (modes.py: 300 ms)
 HOLD_FRACTION = 0.25  # frames slower than this fraction of the stroke's speed are a unit's hold
 EDGE_HOLD_S = 0.4     # a placed unit holds its first and last pose this long while it fades in / out
-SETTLE_S = 0.5        # a gesture unit is over this long after its speech segment ends
+MIN_FADE_OUT_S = 0.4  # a unit cut short by its deadline still fades out over at least this long
+MIN_RISE_S = 0.25     # ... and rises to its stroke over at least this long
+PREP_S = 0.1          # a gesture unit begins at most this long before its speech segment starts
+SETTLE_S = 0.2        # a gesture unit is over this long after its speech segment ends
+# Chance that a stressed non-lexicon word gets a beat: in short speech, in long speech, and in long
+# speech once its segment has lasted LONG_SPEECH_S (the paper's long speaking is the most active).
+BEAT_P_SHORT, BEAT_P_LONG, BEAT_P_LONG_LATE = 0.35, 0.7, 0.95
 
 VOICE_BASES = ["en", "en-us", "en-gb-scotland", "en-gb-x-rp", "en-029", "en-us-nyc", "en-gb-x-gbclan",
                "en-gb-x-gbcwmd"]
@@ -290,29 +302,39 @@ def _schedule(rng, plans, words, lib: Library, lexicon: Lexicon, n_frames: int):
             unit = lib.units[cls][rng.integers(len(lib.units[cls]))]
             q, stroke = time_scale(unit.quats, unit.stroke, float(rng.uniform(0.85, 1.15)))
             gain = float(rng.uniform(0.85, 1.0) if long_speech else rng.uniform(0.6, 0.8))
-            stroke_s = onset_s - float(rng.uniform(0.0, 0.2))
+            # On a segment's first words the stroke lands on the onset rather than up to 0.2 s before
+            # it, so that the rise to it does not fill the silence before the speech.
+            early_s = 0.2 if onset_s - seg_start[si] > 0.5 else 0.05
+            stroke_s = onset_s - float(rng.uniform(0.0, early_s))
             kind = "lexicon"
         elif _beat_word(text, lexicon) and rng.random() < (
-                (0.75 if onset_s - seg_start[si] >= LONG_SPEECH_S else 0.4) if long_speech else 0.1):
+                (BEAT_P_LONG_LATE if onset_s - seg_start[si] >= LONG_SPEECH_S else BEAT_P_LONG) if long_speech
+                else BEAT_P_SHORT):
             unit = all_units[rng.integers(len(all_units))]
             lo = max(0, unit.stroke - 8)
             q, stroke = time_scale(unit.quats[lo:unit.stroke + 11], unit.stroke - lo,
                                    float(rng.uniform(0.8, 1.1)))
-            gain = float(rng.uniform(0.5, 0.8) if long_speech else rng.uniform(0.25, 0.45))
+            gain = float(rng.uniform(0.7, 1.0) if long_speech else rng.uniform(0.35, 0.55))
             stroke_s = onset_s - float(rng.uniform(0.0, 0.1))
             kind, forced = "beat", False
         else:
             continue
         start = int(round(stroke_s * FPS)) - stroke
         deadline = int(round((seg_end[si] + SETTLE_S) * FPS))
-        keep = max(stroke + int(round(FADE_OUT_S * FPS)) + 1, deadline - start)
+        keep = max(stroke + int(round(MIN_FADE_OUT_S * FPS)) + 1, deadline - start)
         q = shorten_hold(lib.skel, q, stroke, keep)
         # Hold the first and last poses a moment, so the crossfades from and back to the pose below
         # are slow (a crossfade between distant poses is itself a movement).
         pre, post = int(round(EDGE_HOLD_S * FPS)), int(round(EDGE_HOLD_S * FPS))
+        post = max(0, min(post, deadline - (start + q.shape[0])))   # no hold past the deadline
         q = np.concatenate([np.repeat(q[:1], pre, axis=0), q, np.repeat(q[-1:], post, axis=0)])
         stroke += pre
         start -= pre
+        # Nor may it begin long before its speech segment: the preparation is cut to PREP_S before the
+        # first word, so the silence before someone speaks stays calm (the stroke still lands on time).
+        early = min(int(round((seg_start[si] - PREP_S) * FPS)) - start, stroke - int(round(MIN_RISE_S * FPS)))
+        if early > 0:
+            q, stroke, start = q[early:], stroke - early, start + early
         if not forced and start < busy_until - 4:
             continue
         p = PlacedUnit(unit, q, stroke, start, gain)
@@ -374,7 +396,7 @@ def run(args: argparse.Namespace) -> int:
         entries.append(clip["entry"])
     hours = sum(e["duration_s"] for e in entries) / 3600
     manifest = {
-        "format": "bodyformer-corpus", "version": 1, "seed": args.seed, "fps": FPS,
+        "format": "bodyformer-corpus", "version": 2, "seed": args.seed, "fps": FPS,
         "sample_rate_hz": SAMPLE_RATE_HZ, "hours": round(hours, 4),
         "mocap_files": lib.n_files, "units": {c: len(u) for c, u in sorted(lib.units.items())},
         "still_stretches": len(lib.stills), "voices": voices,

@@ -4,8 +4,11 @@ Layers, bottom to top, for a clip of F frames at 20 fps:
 
 1. **Stance** (Hips rotation, legs, Hips position): one frame of a still stretch, held for the whole
    clip; the Hips stay at x = z = 0 (no drift), so the lower body stands and the root stays put.
-2. **Idle** (upper body): still stretches of real clips, slowed down by 1.6-2.4x and chained with
-   ``IDLE_CROSSFADE_S`` slerp crossfades: calm listening motion, never synthesised from nothing.
+2. **Idle** (upper body): still stretches of real clips, slowed down by ``IDLE_SLOWDOWN`` and chained
+   with ``IDLE_CROSSFADE_S`` slerp crossfades, then drawn toward the stance's own upper-body pose by
+   ``slerp(stance, idle, IDLE_AMPLITUDE)``: calm listening motion (about a third of the speed of the raw
+   still stretches), never synthesised from nothing. Silence must be clearly calmer than speech, or a
+   model trained on the corpus has no reason to move more while someone talks.
 3. **Events** (upper body), in time order: a gesture unit placed so that its stroke frame falls on
    the event's stroke time, blended in as ``slerp(below, unit, gain * envelope)`` where the envelope
    rises over ``FADE_IN_S`` and falls over ``FADE_OUT_S`` (smoothstep). A beat is a short piece of a
@@ -21,6 +24,8 @@ from bodyformer.model.corpus.mocap import FPS, Skeleton, resample_quats, slerp
 from bodyformer.model.corpus.units import GestureUnit, StillStretch
 
 IDLE_CROSSFADE_S = 0.6
+IDLE_SLOWDOWN = (2.2, 3.2)   # still stretches play this many times slower
+IDLE_AMPLITUDE = 0.4         # idle motion keeps this share of its distance from the stance pose
 FADE_IN_S = 0.8
 FADE_OUT_S = 0.8
 
@@ -67,7 +72,7 @@ def idle_layer(stretches: list[StillStretch], n_frames: int, rng: np.random.Gene
     out = None
     while out is None or out.shape[0] < n_frames:
         s = stretches[rng.integers(len(stretches))]
-        q, _ = time_scale(s.quats, 0, float(rng.uniform(1.6, 2.4)))
+        q, _ = time_scale(s.quats, 0, float(rng.uniform(*IDLE_SLOWDOWN)))
         if rng.random() < 0.5:
             q = q[::-1].copy()          # still motion played backwards is still natural
         if out is None:
@@ -85,7 +90,7 @@ def compose(skel: Skeleton, n_frames: int, stance: StillStretch, stance_frame: i
     """The clip's (quats (F, J, 4), Hips positions in cm (F, 3))."""
     upper = skel.upper_mask()
     quats = np.broadcast_to(stance.quats[stance_frame], (n_frames,) + stance.quats.shape[1:]).copy()
-    quats[:, upper] = idle[:n_frames][:, upper]
+    quats[:, upper] = slerp(quats[:, upper], idle[:n_frames][:, upper], IDLE_AMPLITUDE)
     hips = stance.hips_cm[stance_frame].copy()
     hips[[0, 2]] = 0.0
     for p in sorted(placed, key=lambda p: (p.start, p.stroke)):

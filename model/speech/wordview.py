@@ -36,9 +36,10 @@ from bodyformer.model.speech.audio import FPS
 PREDICTED_WORD_FRAMES = 6  # 300 ms per predicted word
 MAX_PREDICTED = 3
 
-# Recognition delay (word end -> word available), seconds, drawn uniformly. A placeholder until the
-# ASR lag is measured (realtime/asr.py); change it only here.
-RECOGNITION_DELAY_RANGE_S = (0.3, 1.0)
+# Recognition delay (word end -> word available), seconds, drawn uniformly: the central 90 % (p5-p95)
+# of pocketsphinx's measured emission lag on the corpus's Piper test speech (docs/RESULTS.md, "ASR on
+# natural speech"). Change it only here; the prepared cache and the checkpoint depend on it.
+RECOGNITION_DELAY_RANGE_S = (0.45, 1.05)
 
 
 def recognition_delays(rng: np.random.Generator, n: int, lo_s: float | None = None,
