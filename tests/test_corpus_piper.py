@@ -113,3 +113,24 @@ def test_a_tiny_corpus_builds_with_both_engines(tmp_path):
             spoken[int(w.start_s * 20): int(np.ceil(w.end_s * 20))] = True
         assert rms[spoken].mean() > 10 * rms[~spoken].mean()
     assert "Piper" in (out / "README.md").read_text()
+
+
+def test_words_are_matched_phrase_by_phrase_when_the_phonemizer_joins_words():
+    """espeak's phonemizer joins "from the" into one phoneme word; the text's words must still not
+    straddle the comma's pause: each phrase's words stay inside that phrase's own span."""
+    from bodyformer.model.corpus.tts import match_words
+
+    texts = ["Yes", "the", "view", "from", "the", "hill", "because", "we", "came"]
+    ends = [True, False, False, False, False, True, False, False, True]
+    # phoneme words (start, end, phrase): "Yes" | "the view fromthe hill" | "because we came"
+    spans = [(0, 100, 0), (300, 350, 1), (350, 450, 1), (450, 560, 1), (560, 700, 1),
+             (1200, 1300, 2), (1300, 1350, 2), (1350, 1500, 2)]
+    got = match_words(texts, spans, ends)
+    assert [w[0] for w in got] == texts
+    assert got[0][1:] == (0, 100)
+    assert all(300 <= a < b <= 700 for _, a, b in got[1:6])          # inside phrase 1, not in the pause
+    assert [w[1:] for w in got[6:]] == [(1200, 1300), (1300, 1350), (1350, 1500)]
+    starts = [a for _, a, _ in got]
+    assert starts == sorted(starts)
+    # counts that agree are matched one to one, phrases or not
+    assert match_words(["a", "b"], [(0, 5), (7, 9)]) == [("a", 0, 5), ("b", 7, 9)]

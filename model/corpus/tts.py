@@ -25,8 +25,11 @@ no pitch control; the clip's draws map to its own knobs: ``length_scale = PIPER_
 memory (``onnx``) to output its per-phoneme durations (piper's ``include_alignments``, hop 256 samples
 at 22,050 Hz = 11.6 ms); phonemes between spaces are one word, punctuation phonemes are pauses. Where
 espeak's phonemizer splits a sentence into a different number of words than the text (numbers,
-abbreviations), the text's words are spread over the phoneme words' span by length instead
-(``PiperTimingStats`` counts such sentences). VITS draws noise inside the graph (two
+abbreviations, and function words it joins: "from the" is one phoneme word), the words are matched
+phrase by phrase (phrases end at punctuation, which Piper pauses on) and a phrase whose counts differ
+spreads its words by length over its own span, so no word straddles a pause (``PiperTimingStats``
+counts such sentences; only when the phrases disagree too is the whole sentence spread). VITS draws
+noise inside the graph (two
 ``RandomNormalLike`` nodes without a seed); for determinism each clip gets a fresh one-thread ONNX
 session whose random nodes are seeded from the clip's seed, so the same clip gives the same samples.
 Audio is resampled to 16 kHz and scaled to an active level of ``PIPER_LEVEL_DBFS``.
@@ -269,7 +272,8 @@ def check_piper() -> None:
 @dataclass
 class PiperTimingStats:
     sentences: int = 0
-    spread: int = 0       # sentences whose word count differed from the phoneme words
+    spread: int = 0           # sentences whose word count differed from the phoneme words
+    sentence_spread: int = 0  # ... and whose phrases (pauses) did not line up either
 
 
 PIPER_TIMING = PiperTimingStats()
@@ -306,36 +310,75 @@ def _seeded_session(proto, seed: int):
                                         providers=["CPUExecutionProvider"])
 
 
-def piper_word_spans(alignments) -> list[tuple[int, int]]:
-    """[(start, end) samples] of each phoneme word: phonemes between spaces, punctuation excluded."""
-    spans: list[tuple[int, int]] = []
-    pos, cur = 0, None
+def piper_word_spans(alignments) -> list[tuple[int, int, int]]:
+    """[(start, end, phrase) samples] of each phoneme word: phonemes between spaces, punctuation
+    excluded; ``phrase`` counts the pauses (punctuation phonemes) before the word."""
+    spans: list[tuple[int, int, int]] = []
+    pos, cur, phrase = 0, None, 0
     for a in alignments:
         ph, n = a.phoneme, int(a.num_samples)
         if ph == " " or ph in _PIPER_PAUSES or ph in _PIPER_SKIP:
             if cur is not None and ph != "_":
-                spans.append(cur)
+                spans.append((*cur, phrase))
                 cur = None
+            if ph in _PIPER_PAUSES and spans and spans[-1][2] == phrase:
+                phrase += 1
         else:
             cur = (pos, pos + n) if cur is None else (cur[0], pos + n)
         pos += n
     if cur is not None:
-        spans.append(cur)
+        spans.append((*cur, phrase))
     return spans
 
 
-def match_words(texts: list[str], spans: list[tuple[int, int]]) -> list[tuple[str, int, int]]:
-    """Text words onto phoneme-word spans: one to one when the counts agree, else spread by length."""
-    if not texts:
-        return []
-    if len(texts) == len(spans):
-        return [(t, a, b) for t, (a, b) in zip(texts, spans)]
-    PIPER_TIMING.spread += 1
-    lo = spans[0][0] if spans else 0
-    hi = spans[-1][1] if spans else 0
+def _spread(texts: list[str], lo: int, hi: int) -> list[tuple[str, int, int]]:
     weights = np.array([len(t) + 1 for t in texts], np.float64)
     edges = lo + np.concatenate([[0.0], np.cumsum(weights)]) / weights.sum() * (hi - lo)
     return [(t, int(edges[i]), int(edges[i + 1])) for i, t in enumerate(texts)]
+
+
+PHRASE_END = ",;:.!?"
+
+
+def _text_phrases(texts: list[str], phrase_ends: list[bool]) -> list[list[str]]:
+    """Text words grouped into phrases; phrase_ends[i]: punctuation (a pause) follows word i."""
+    phrases: list[list[str]] = [[]]
+    for t, end in zip(texts, phrase_ends):
+        phrases[-1].append(t)
+        if end:
+            phrases.append([])
+    return [ph for ph in phrases if ph]
+
+
+def match_words(texts: list[str], spans, phrase_ends: list[bool] | None = None) -> list[tuple[str, int, int]]:
+    """Text words onto phoneme-word spans ``(start, end[, phrase])``: one to one when the counts agree;
+    ``phrase_ends`` (default: from the words' own trailing punctuation) marks the words a pause follows;
+    else phrase by phrase (espeak's phonemizer joins some function words, "from the" -> "fɹʌmðə"),
+    spreading a phrase's words by length over that phrase's own span, so no word straddles a pause;
+    only when even the phrases disagree, over the whole sentence's span."""
+    if not texts:
+        return []
+    spans = [tuple(s) + (0,) * (3 - len(s)) for s in spans]
+    if len(texts) == len(spans):
+        return [(t, a, b) for t, (a, b, _) in zip(texts, spans)]
+    PIPER_TIMING.spread += 1
+    by_phrase: dict[int, list[tuple[int, int, int]]] = {}
+    for sp in spans:
+        by_phrase.setdefault(sp[2], []).append(sp)
+    span_phrases = [by_phrase[k] for k in sorted(by_phrase)]
+    if phrase_ends is None:
+        phrase_ends = [bool(t) and t[-1] in PHRASE_END for t in texts]
+    text_phrases = _text_phrases(texts, phrase_ends)
+    if len(span_phrases) == len(text_phrases):
+        out = []
+        for words, sps in zip(text_phrases, span_phrases):
+            if len(words) == len(sps):
+                out += [(t, a, b) for t, (a, b, _) in zip(words, sps)]
+            else:
+                out += _spread(words, sps[0][0], sps[-1][1])
+        return out
+    PIPER_TIMING.sentence_spread += 1
+    return _spread(texts, spans[0][0] if spans else 0, spans[-1][1] if spans else 0)
 
 
 def piper_params(req: SpeechRequest) -> dict:
@@ -358,14 +401,16 @@ def speak_clip_piper(requests: list[SpeechRequest], seed: int = 1) -> list[Utter
         for chunk in voice.synthesize(req.text, syn_config=cfg, include_alignments=True):
             audio = np.asarray(chunk.audio_float_array, np.float32)
             if chunk.phoneme_alignments:
-                for (a, b) in piper_word_spans(chunk.phoneme_alignments):
-                    words.append((offset + a, offset + min(b, audio.size)))
+                for (a, b, phrase) in piper_word_spans(chunk.phoneme_alignments):
+                    words.append((offset + a, offset + min(b, audio.size), (len(pieces), phrase)))
             pieces.append(audio)
             offset += audio.size
         audio = np.concatenate(pieces) if pieces else np.zeros(0, np.float32)
         PIPER_TIMING.sentences += 1
-        texts_ = [w for w in (_word_text(tok.encode(), 1, len(tok.encode())) for tok in req.text.split()) if w]
-        utts.append(_piper_utterance(audio, rate_hz, match_words(texts_, words)))
+        tokens = [(_word_text(tok.encode(), 1, len(tok.encode())), tok) for tok in req.text.split()]
+        texts_ = [w for w, _ in tokens if w]
+        ends = [tok.rstrip("\"')]").endswith(tuple(PHRASE_END)) for w, tok in tokens if w]
+        utts.append(_piper_utterance(audio, rate_hz, match_words(texts_, words, ends)))
     return utts
 
 
