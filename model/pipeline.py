@@ -33,6 +33,7 @@ from bodyformer.model.streaming import StreamingGenerator
 # Transcript words are shown as if an ASR had emitted them this long after their end.
 TRANSCRIPT_DELAY_S = float(np.mean(RECOGNITION_DELAY_RANGE_S))
 WORD_DIM = 32
+HISTORY_WORDS = 64    # recognised words a featuriser keeps (the context window is 15, the n-gram's 2)
 
 
 @dataclass
@@ -72,6 +73,8 @@ class WordFeaturizer:
         if not word:
             return None
         self.history.append(word)
+        if len(self.history) > 2 * HISTORY_WORDS:        # a live run may last hours: keep what is read
+            del self.history[:-HISTORY_WORDS]
         window = self.embedder.context_words + 1
         feature = self.pca.transform(self.embedder.embed_contexts(
             self.embedder.contexts(self.history[-window:])[-1:]))[0].astype(np.float32)
@@ -81,7 +84,7 @@ class WordFeaturizer:
 class FramePipeline:
     def __init__(self, ckpt: Checkpoint, lookahead_frames: int = 1, seed: int = 0, start_frame: int = 0,
                  use_words: bool = True, featurizer: WordFeaturizer | None = None,
-                 defer_words: bool = False, external_words: bool = False):
+                 defer_words: bool = False, external_words: bool = False, keep_vad_log: bool = True):
         lo, hi = ckpt.lookahead_range
         if not lo <= lookahead_frames <= hi:
             from bodyformer.model.errors import UserError
@@ -113,6 +116,7 @@ class FramePipeline:
                              daemon=True).start()
         self.frame_modes: deque[int] = deque()
         self.frames_in = 0
+        self.keep_vad_log = bool(keep_vad_log)      # every frame's voice activity (synth); off live
         self.vad_log: list[bool] = []
 
     def _load_words(self, featurizer) -> None:
@@ -155,7 +159,8 @@ class FramePipeline:
         out = []
         for mel_t in np.asarray(mel_frames).reshape(-1, 27):
             voiced = self.vad.push(mel_t)
-            self.vad_log.append(voiced)
+            if self.keep_vad_log:
+                self.vad_log.append(voiced)
             mode, tprime = self.modes.push(voiced)
             words_t = self.word_view.feature(self.frames_in, voiced)
             x = (np.concatenate([mel_t, words_t]) - self.speech_mean) / self.speech_std

@@ -48,11 +48,13 @@ import socket
 import sys
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.realtime.histogram import Histogram
 
 DEMO_WAV = Path(__file__).resolve().parents[1] / "model" / "assets" / "demo.wav"
 MODEL_FPS = 20
@@ -164,6 +166,40 @@ def stats_ms(values) -> dict:
             "p99": _r(np.percentile(a, 99)), "mean": _r(a.mean()), "max": _r(a.max())}
 
 
+def histogram_stats_ms(h) -> dict:
+    """``stats_ms``' shape from a realtime.histogram.Histogram (bounded memory, for long runs)."""
+    if h.count == 0:
+        return stats_ms([])
+    return {"n": h.count, "p50": _r(h.percentile(50)), "p95": _r(h.percentile(95)),
+            "p99": _r(h.percentile(99)), "mean": _r(h.mean), "max": _r(h.max)}
+
+
+class TenthsLatency:
+    """Latency of the first and of the last tenth of a run expected to send ``expected`` frames, in
+    bounded memory: a histogram of the first tenth, a ring of the latest tenth (a run stopped early
+    still reports its own last tenth)."""
+
+    def __init__(self, expected: int):
+        self.tenth = max(1, int(expected) // 10)
+        self.first = Histogram()
+        self.last: deque[float] = deque(maxlen=self.tenth)
+        self.n = 0
+
+    def add(self, latency_ms: float) -> None:
+        if self.n < self.tenth:
+            self.first.add(latency_ms)
+        self.last.append(latency_ms)
+        self.n += 1
+
+    def report(self) -> dict:
+        last = list(self.last)
+        first, last_s = histogram_stats_ms(self.first), stats_ms(last)
+        drift = None
+        if self.n:
+            drift = _r(float(np.percentile(last, 99)) - self.first.percentile(99))
+        return {"latency_first_tenth_ms": first, "latency_last_tenth_ms": last_s, "p99_drift_ms": drift}
+
+
 def _r(x, digits: int = 3):
     x = float(x)
     return round(x, digits) if np.isfinite(x) else None
@@ -257,11 +293,14 @@ class StageTimer:
     """Durations per stage, in ms. Appends from several threads are fine (one list per stage)."""
 
     def __init__(self):
-        self.ms: dict[str, list[float]] = {}
+        self.ms: dict[str, Histogram] = {}      # bounded: a soak runs for an hour
         self._frame_pending_ms = 0.0
 
     def add(self, stage: str, ms: float) -> None:
-        self.ms.setdefault(stage, []).append(ms)
+        h = self.ms.get(stage)
+        if h is None:
+            h = self.ms.setdefault(stage, Histogram())
+        h.add(ms)
 
     def wrap(self, obj, attr: str, stage: str | None, per_frame_features: bool = False,
              end_of_frame: bool = False) -> None:
@@ -288,7 +327,7 @@ class StageTimer:
         setattr(obj, attr, timed)
 
     def summary(self) -> dict:
-        return {k: stats_ms(v) for k, v in self.ms.items()}
+        return {k: histogram_stats_ms(v) for k, v in self.ms.items()}
 
 
 class _TimedSource:
@@ -296,7 +335,6 @@ class _TimedSource:
 
     def __init__(self, source, timer: StageTimer, clock):
         self.source, self.timer, self.clock = source, timer, clock
-        self.lag_ms: list[float] = []
         self.overflows = 0
 
     def __getattr__(self, name):
@@ -669,6 +707,16 @@ def _run_measured(engine, viewers: Viewers, timer: StageTimer, kind: str, progre
 
         engine.ws._evict, engine.ws.stop = evict, stop
 
+    # latency of the first and last tenth of the run (soak drift), fed as each pose is counted
+    tenths = TenthsLatency(int(round((engine.opts.duration_s or 60.0) * 20)))
+    inner_add = engine.ws_stats.add
+
+    def add_latency(*a, **kw):
+        latency_ms = inner_add(*a, **kw)
+        tenths.add(latency_ms)
+        return latency_ms
+
+    engine.ws_stats.add = add_latency
     samples: list[dict] = []
     done = threading.Event()
 
@@ -679,7 +727,7 @@ def _run_measured(engine, viewers: Viewers, timer: StageTimer, kind: str, progre
             asr = engine.asr
             if progress and time.monotonic() >= next_progress:
                 next_progress += PROGRESS_INTERVAL_S
-                _write_progress(progress, engine, samples, kind)
+                _write_progress(progress, engine, samples, kind, tenths)
             samples.append({"t_s": round(time.monotonic() - t0, 1), "rss_mb": round(rss_now_mb(), 1),
                             "asr_backlog_s": round(getattr(asr, "_backlog", 0) / 16000, 2) if asr else None,
                             "audio_s": round(engine.audio_s, 1), "load1": round(os.getloadavg()[0], 2)})
@@ -698,9 +746,8 @@ def _run_measured(engine, viewers: Viewers, timer: StageTimer, kind: str, progre
     got = viewers.results()
 
     stages = timer.summary()
-    lags = [w["lag_ms"] for w in engine.words]
-    stages["asr_lag"] = stats_ms(lags)
-    model_ms = sum(timer.ms.get("encoder", [])) + sum(timer.ms.get("decoder_step", []))
+    stages["asr_lag"] = histogram_stats_ms(engine.word_lag_ms)
+    model_ms = sum(timer.ms[k].total for k in ("encoder", "decoder_step") if k in timer.ms)
     audio_s = summary["audio_s"] or float("nan")
     src = engine.source if hasattr(engine.source, "overflows") else None
     out = {
@@ -730,7 +777,7 @@ def _run_measured(engine, viewers: Viewers, timer: StageTimer, kind: str, progre
         out["rss_growth_mb"] = _r(rss_end - rss_start, 1)
         out.update(_rss_after_warmup(samples, rss_end))
     if kind == "soak":
-        out.update(_soak_report(engine, samples, rss_start, rss_end))
+        out.update(_soak_report(engine, samples, rss_start, rss_end, tenths))
     return out
 
 
@@ -742,18 +789,16 @@ def _stop_on_sigterm(engine) -> None:
         signal.signal(signal.SIGTERM, lambda *_: engine.request_stop())
 
 
-def _write_progress(path, engine, samples: list[dict], kind: str) -> None:
+def _write_progress(path, engine, samples: list[dict], kind: str, tenths: TenthsLatency) -> None:
     """A snapshot of a run still going (read while a long soak runs)."""
     from bodyformer.realtime.engine import write_json_atomic
 
-    lat = list(engine.ws_stats.latency_ms)
-    tenth = max(1, len(lat) // 10)
     asr = engine.asr
     write_json_atomic(path, _clean({
         "bench": kind, "finished": False, "command": _command(), "audio_s": round(engine.audio_s, 1),
         "frames_sent": engine.ws_stats.sent, "underruns": engine.ws_stats.underruns,
-        "vmc_underruns": engine.vmc_stats.underruns, "e2e_latency_ms": stats_ms(lat),
-        "latency_first_tenth_ms": stats_ms(lat[:tenth]), "latency_last_tenth_ms": stats_ms(lat[-tenth:]),
+        "vmc_underruns": engine.vmc_stats.underruns, "e2e_latency_ms": histogram_stats_ms(engine.ws_stats.latency),
+        **{k: v for k, v in tenths.report().items() if k != "p99_drift_ms"},
         "input_overflows": getattr(engine.source, "overflows", None),
         "asr_dropped_s": asr.stats.dropped_s if asr else None,
         "asr_backlog_max_s": max((s["asr_backlog_s"] or 0 for s in samples), default=None),
@@ -802,16 +847,11 @@ def _rss_after_warmup(samples: list[dict], rss_end: float) -> dict:
             "rss_growth_after_warmup_mb": _r(rss_end - later[0]["rss_mb"], 1)}
 
 
-def _soak_report(engine, samples: list[dict], rss_start: float, rss_end: float) -> dict:
-    lat = engine.ws_stats.latency_ms
-    n = len(lat)
-    tenth = max(1, n // 10)
-    first, last = lat[:tenth], lat[-tenth:]
+def _soak_report(engine, samples: list[dict], rss_start: float, rss_end: float, tenths: TenthsLatency) -> dict:
     backlog = [s["asr_backlog_s"] for s in samples if s["asr_backlog_s"] is not None]
     under = engine.ws_stats
     return {"soak": {
-        "latency_first_tenth_ms": stats_ms(first), "latency_last_tenth_ms": stats_ms(last),
-        "p99_drift_ms": _r(np.percentile(last, 99) - np.percentile(first, 99)) if n else None,
+        **tenths.report(),
         "underruns": under.underruns, "vmc_underruns": engine.vmc_stats.underruns,
         "asr_backlog_max_s": max(backlog) if backlog else None,
         "asr_dropped_s": engine.asr.stats.dropped_s if engine.asr else None,

@@ -30,11 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.realtime.histogram import Histogram
 
 FRAME_NS = 50_000_000
 DEFAULT_DELAY_MS = 150
 STATS_INTERVAL_NS = 1_000_000_000
 LATENCY_WINDOW = 400
+KEPT_WORDS = 1000      # recognised words kept for inspection; counts and lags cover every word
 
 
 @dataclass
@@ -72,6 +74,11 @@ def percentiles(values, qs=(50, 95, 99)) -> dict:
     return {f"p{q}": float(np.percentile(a, q)) for q in qs}
 
 
+def histogram_percentiles(h: Histogram, qs=(50, 95, 99)) -> dict:
+    """``percentiles``' shape (NaN where empty) from a Histogram."""
+    return {f"p{q}": float("nan") if h.count == 0 else float(h.percentile(q)) for q in qs}
+
+
 def default_asr() -> str:
     """Whisper when its packages are installed (far fewer wrong words: docs/RESULTS.md, "ASR
     backends"), else pocketsphinx, whose English model ships in its wheel."""
@@ -80,24 +87,31 @@ def default_asr() -> str:
 
 
 class LatencyStats:
-    """Send-time statistics of one output path (thread-safe enough: appended by one thread)."""
+    """Send-time statistics of one output path (appended by one thread), in bounded memory: a run
+    may last hours, so the whole run is kept as histograms and only the last LATENCY_WINDOW
+    latencies as values (for the viewer's stats message)."""
 
     def __init__(self):
-        self.latency_ms: list[float] = []
-        self.lateness_ms: list[float] = []     # actual send - scheduled send (jitter)
+        self.latency = Histogram()              # sent - capture (pts), ms
+        self.lateness = Histogram()             # actual send - scheduled send, ms (jitter)
+        self.recent_latency_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self.underruns = 0
         self.sent = 0
 
-    def add(self, pts_ns: int, scheduled_ns: int, sent_ns: int, underrun: bool) -> None:
+    def add(self, pts_ns: int, scheduled_ns: int, sent_ns: int, underrun: bool) -> float:
+        """Count one send; returns its latency in ms."""
         self.sent += 1
         self.underruns += int(underrun)
-        self.latency_ms.append((sent_ns - pts_ns) / 1e6)
-        self.lateness_ms.append((sent_ns - scheduled_ns) / 1e6)
+        latency_ms = (sent_ns - pts_ns) / 1e6
+        self.latency.add(latency_ms)
+        self.recent_latency_ms.append(latency_ms)
+        self.lateness.add((sent_ns - scheduled_ns) / 1e6)
+        return latency_ms
 
     def summary(self) -> dict:
-        late = np.asarray(self.lateness_ms) if self.lateness_ms else np.zeros(1)
-        return {"e2e_latency_ms": percentiles(self.latency_ms),
-                "jitter_ms": float(np.percentile(late, 95) - np.percentile(late, 5)),
+        p5, p95 = self.lateness.percentile(5), self.lateness.percentile(95)
+        return {"e2e_latency_ms": histogram_percentiles(self.latency),
+                "jitter_ms": float(p95 - p5) if self.lateness.count else 0.0,
                 "underruns": self.underruns, "sent": self.sent}
 
 
@@ -168,7 +182,9 @@ class Engine:
         self.audio_s = 0.0
         self.frames_made = 0
         self.mode = "NS"
-        self.words: list[dict] = []
+        self.words: deque[dict] = deque(maxlen=KEPT_WORDS)     # the last recognised words
+        self.words_total = 0
+        self.word_lag_ms = Histogram()                         # emission - word end, every word
         self._cv = threading.Condition()
         self._stop = threading.Event()
         self._stop_requested = threading.Event()   # SIGTERM: finish cleanly at the next chunk
@@ -203,7 +219,8 @@ class Engine:
         asr_words = not opts.transcript and opts.asr != "none"
         self.pipeline = FramePipeline(self.ckpt, self.lookahead, seed=opts.seed,
                                       defer_words=asr_words and opts.asr_in_process,
-                                      external_words=asr_words and not opts.asr_in_process)
+                                      external_words=asr_words and not opts.asr_in_process,
+                                      keep_vad_log=False)
         self.source = self._make_source()
         if opts.transcript:
             from bodyformer.model.speech.transcripts import read_transcript
@@ -433,7 +450,10 @@ class Engine:
                 self.pipeline.add_word_features(start_s, end_s, float(self.pipeline.frames_in), *got)
             taken.append({"w": e.text, "start_ns": e.start_ns, "end_ns": e.end_ns, "final": True,
                           "lag_ms": e.lag_ms})
-        self.words += taken
+        self.words.extend(taken)
+        self.words_total += len(taken)
+        for w in taken:
+            self.word_lag_ms.add(w["lag_ms"])
         if taken and self.ws is not None:
             from bodyformer.realtime.outputs.ws import make_words_message
             self.ws.publish(make_words_message(taken))
@@ -526,7 +546,7 @@ class Engine:
         if self.ws is None:
             return
         from bodyformer.realtime.outputs.ws import make_stats_message
-        window = self.ws_stats.latency_ms[-LATENCY_WINDOW:]
+        window = list(self.ws_stats.recent_latency_ms)
         lat = percentiles(window) if window else {"p50": 0.0, "p95": 0.0, "p99": 0.0}
         vmc_errors = self.vmc.stats.send_errors if self.vmc is not None else None
         self.ws.publish(make_stats_message(lat, self.ws_stats.underruns, 20.0, self.mode,
@@ -563,15 +583,14 @@ class Engine:
             "rtf_model": self.compute_s / self.audio_s if self.audio_s else float("nan"),
             "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "first_pose_s": (self.first_pose_ns - self.started_ns) / 1e9 if self.first_pose_ns else None,
-            "words": len(self.words),
+            "words": self.words_total,
         }
         if self.vmc is not None:
             out["vmc"]["send_errors"] = self.vmc.stats.send_errors
         if self.asr is not None:
             s = self.asr.stats
-            lags = [w["lag_ms"] for w in self.words]
             out["asr"] = {"backend": self.opts.asr, "processed_s": s.processed_s, "dropped_s": s.dropped_s,
-                          "errors": s.errors, "lag_ms": percentiles(lags)}
+                          "errors": s.errors, "lag_ms": histogram_percentiles(self.word_lag_ms)}
         if self.recorder is not None:
             out["record"] = str(self.opts.record)
         if self.opts.input == "mic":

@@ -104,6 +104,27 @@ def test_live_object_equals_batch_function(lookahead):
     assert (batch != 0).any(axis=1).mean() > 0.3
 
 
+def test_live_object_forgets_old_words_without_changing_the_view():
+    """A run of hours must not keep every word: past KEEP_WORDS arrivals the oldest finished words go,
+    and the view stays equal to the batch function's over all of them."""
+    from bodyformer.model.speech import wordview
+
+    rng = np.random.default_rng(5)
+    n_words = 3 * wordview.KEEP_WORDS
+    first, stop, arrive, feats, predicted, empty, vad = _random_case(rng, n_words=n_words, n_frames=n_words * 14)
+    batch = live_word_view(first, stop, arrive, feats, predicted, empty, vad, 1)
+    live = LiveWordView(D, 1, empty)
+    got, i, held = [], 0, 0
+    for t in range(vad.size):
+        while i < n_words and np.maximum.accumulate(arrive)[i] <= t + 2:
+            live.add_word(first[i], stop[i], arrive[i], feats[i], predicted[i])
+            i += 1
+        got.append(live.feature(t, bool(vad[t])))
+        held = max(held, len(live._features))
+    np.testing.assert_array_equal(np.stack(got), batch)
+    assert i == n_words and held <= 2 * wordview.KEEP_WORDS + 1 < n_words
+
+
 def test_live_object_holds_back_words_pushed_early():
     rng = np.random.default_rng(9)
     first, stop, arrive, feats, predicted, empty, vad = _random_case(rng)

@@ -34,6 +34,7 @@ import numpy as np
 from bodyformer.model.speech.audio import FPS
 
 PREDICTED_WORD_FRAMES = 6  # 300 ms per predicted word
+KEEP_WORDS = 256           # LiveWordView forgets words older than this many arrivals once they are over
 MAX_PREDICTED = 3
 
 # Recognition delay (word end -> word available), seconds, drawn uniformly: the central 90 % (p5-p95)
@@ -154,6 +155,17 @@ class LiveWordView:
         self._features.append(np.asarray(feature, np.float32).reshape(self.dim))
         self._predicted.append(_as_predicted(predicted, self.dim))
 
+    def _forget_before(self, limit: int, t: int) -> int:
+        """Drop the oldest words (at most ``limit``, never the last arrived one) that end by frame t:
+        frames are fed in order, so they can never be shown again, and a live run may last hours.
+        Their stops stay in the later ``_max_stop`` values, which remain valid upper bounds."""
+        k = 0
+        while k < limit and self._stop[k] <= t:
+            k += 1
+        for lst in (self._first, self._stop, self._max_stop, self._arrive, self._features, self._predicted):
+            del lst[:k]
+        return k
+
     def set_predicted_empty(self, predicted_empty) -> None:
         """The predictions after the empty history, when they become known after the start."""
         self._empty = _as_predicted(predicted_empty, self.dim)
@@ -168,6 +180,8 @@ class LiveWordView:
             raise ValueError(f"frames must be fed in order: expected {self._next_frame}, got {t}")
         self._next_frame += 1
         n = bisect.bisect_right(self._arrive, t + self.lookahead + 1)
+        if n > 2 * KEEP_WORDS:
+            n -= self._forget_before(n - KEEP_WORDS, t)
         for j in range(n - 1, -1, -1):
             if self._max_stop[j] <= t:
                 break  # no word up to j reaches frame t
