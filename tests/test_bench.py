@@ -125,3 +125,18 @@ def test_rss_after_warmup_and_stats():
     s = bench.stats_ms([1.0, 2.0, 3.0, 4.0])
     assert s["n"] == 4 and s["p50"] == 2.5 and s["max"] == 4.0
     assert bench.stats_ms([])["p50"] is None
+
+
+def test_tenths_latency_keeps_first_and_latest_tenth_in_bounded_memory():
+    t = bench.TenthsLatency(expected=100)
+    for k in range(250):                       # ran longer than expected: the ring keeps the latest 10
+        t.add(100.0 + k)
+    r = t.report()
+    assert r["latency_first_tenth_ms"]["n"] == 10 and r["latency_first_tenth_ms"]["max"] == 109.0
+    assert r["latency_last_tenth_ms"]["n"] == 10 and r["latency_last_tenth_ms"]["p50"] == 344.5
+    assert r["p99_drift_ms"] == pytest.approx(349 - 109, rel=0.01)
+    assert len(t.last) == 10
+    empty = bench.TenthsLatency(expected=0).report()
+    assert empty["latency_first_tenth_ms"]["n"] == 0 and empty["p99_drift_ms"] is None
+    h = bench.histogram_stats_ms(bench.Histogram())
+    assert h == bench.stats_ms([])
