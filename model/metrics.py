@@ -75,6 +75,41 @@ def speaking_speed_ratio(speed: np.ndarray, modes: np.ndarray) -> dict:
     return {"speech_mps": s, "silence_mps": q, "ratio": s / q if s is not None and q else None}
 
 
+class SpeakingSpeedMeter:
+    """``speaking_speed_ratio(summed_joint_speed(positions), modes)``, one frame at a time, in constant
+    memory (a live run). Frame 0 takes frame 1's speed, as ``summed_joint_speed`` does."""
+
+    def __init__(self, fps: float = 20.0):
+        self.fps = float(fps)
+        self._prev = None
+        self._first_mode = None
+        self.sums = [0.0, 0.0]      # not speaking, speaking
+        self.counts = [0, 0]
+
+    def _count(self, speed: float, mode: int) -> None:
+        k = int(mode > 0)
+        self.sums[k] += speed
+        self.counts[k] += 1
+
+    def add(self, pos_m: np.ndarray, mode: int) -> None:
+        """One frame's joint positions (J, 3) in metres and its speaking mode (0 NS, 1 SS, 2 LS)."""
+        pos_m = np.asarray(pos_m, np.float64)
+        if self._prev is None:
+            self._first_mode = int(mode)
+        else:
+            speed = float(np.linalg.norm(pos_m - self._prev, axis=-1).sum() * self.fps)
+            if self._first_mode is not None:
+                self._count(speed, self._first_mode)
+                self._first_mode = None
+            self._count(speed, int(mode))
+        self._prev = pos_m
+
+    def result(self) -> dict:
+        s = self.sums[1] / self.counts[1] if self.counts[1] else None
+        q = self.sums[0] / self.counts[0] if self.counts[0] else None
+        return {"speech_mps": s, "silence_mps": q, "ratio": s / q if s is not None and q else None}
+
+
 def diversity_cm(pos_a_m: np.ndarray, pos_b_m: np.ndarray) -> float:
     n = min(len(pos_a_m), len(pos_b_m))
     return float(np.linalg.norm(pos_a_m[:n] - pos_b_m[:n], axis=-1).mean() * 100.0)

@@ -65,6 +65,7 @@ class LiveOptions:
     threads: int = 1
     duration_s: float | None = None
     quiet: bool = False
+    motion_stats: bool = False     # measure joint speed while speaking vs not (live --stats)
 
 
 def percentiles(values, qs=(50, 95, 99)) -> dict:
@@ -177,6 +178,11 @@ class Engine:
         self.started_ns = self.clock.now_ns()
         self.first_pose_ns: int | None = None
         self.ws_stats = LatencyStats()
+        self.speed_meter = None
+        if opts.motion_stats:
+            from bodyformer.model.metrics import SpeakingSpeedMeter
+
+            self.speed_meter = SpeakingSpeedMeter()
         self.vmc_stats = LatencyStats()
         self.compute_s = 0.0
         self.audio_s = 0.0
@@ -466,6 +472,8 @@ class Engine:
             sample0, capture0 = timeline
             pts_ns = capture0 + (pf.frame * 800 - sample0) * 1_000_000_000 // 16000
             clip, root, quats = self.outputs.decode(pf.pose)
+            if self.speed_meter is not None:
+                self.speed_meter.add(clip.positions_m()[0], pf.mode)
             pose = HumanoidPose(pf.frame, int(pts_ns), root, quats, modes[pf.mode])
             if self.recorder is not None:
                 self.recorder.write_frame(self.outputs.decoder.bvh_channels(clip)[0])
@@ -585,6 +593,8 @@ class Engine:
             "first_pose_s": (self.first_pose_ns - self.started_ns) / 1e9 if self.first_pose_ns else None,
             "words": self.words_total,
         }
+        if self.speed_meter is not None:
+            out["speaking_speed"] = self.speed_meter.result()
         if self.vmc is not None:
             out["vmc"]["send_errors"] = self.vmc.stats.send_errors
         if self.asr is not None:
@@ -610,6 +620,11 @@ def format_summary(s: dict) -> str:
                      f"p95 {v['p95']:.1f} ms; underruns {s['vmc']['underruns']}")
         lines.append(f"set OBS's audio sync offset to about {round(lat['p50'])} ms so voice and gestures line up")
     lines.append(f"model compute: {s['rtf_model']:.3f} s per second of audio; memory {s['rss_mb']:.0f} MB")
+    if "speaking_speed" in s:
+        r = s["speaking_speed"]
+        fmt = lambda v: "-" if v is None else f"{v:.3f}"   # noqa: E731
+        lines.append(f"joint speed: speaking {fmt(r['speech_mps'])} m/s, not speaking {fmt(r['silence_mps'])} m/s, "
+                     f"ratio {fmt(r['ratio'])}")
     return "\n".join(lines)
 
 

@@ -59,6 +59,8 @@ def add_arguments(parser) -> None:
     out.add_argument("--log", help="write per-frame capture/send times to this JSONL file")
     out.add_argument("--summary-json", help="write the run's summary (latency, underruns, ...) here")
     out.add_argument("--quiet", action="store_true", help="print only the summary")
+    out.add_argument("--stats", action="store_true",
+                     help="also measure joint speed while speaking vs not speaking (printed in the summary)")
 
 
 def is_loopback(host: str) -> bool:
@@ -105,7 +107,7 @@ def options_from_args(args) -> LiveOptions:
         vmc_bundle=not args.vmc_no_bundle, ws=ws, allow_origin=args.allow_origin,
         token=access_token(ws, args.token), reconnect=args.reconnect,
         record=args.record, log=args.log, seed=args.seed, threads=args.threads, duration_s=args.duration_s,
-        quiet=args.quiet)
+        quiet=args.quiet, motion_stats=args.stats)
 
 
 def run_engine(opts: LiveOptions, summary_json=None) -> dict:

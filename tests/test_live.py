@@ -31,11 +31,14 @@ def free_port(kind=socket.SOCK_STREAM) -> int:
 def test_live_on_a_wav_gives_the_same_poses_as_synth_streaming(tiny_dataset, tiny_checkpoint, tmp_path):
     wav, tsv = tiny_dataset / "wav" / "clip02.wav", tiny_dataset / "tsv" / "clip02.tsv"
     live = bf("live", "--input", wav, "--transcript", tsv, "--fast", "--no-vmc", "--no-ws", "--seed", 3,
-              "--checkpoint", tiny_checkpoint, "--record", tmp_path / "live.bvh", "--quiet")
+              "--checkpoint", tiny_checkpoint, "--record", tmp_path / "live.bvh", "--quiet", "--stats")
     assert live.returncode == 0, live.stderr
     synth = bf("synth", wav, "--transcript", tsv, "--streaming", "--seed", 3, "--checkpoint", tiny_checkpoint,
-               "-o", tmp_path / "synth.bvh")
+               "-o", tmp_path / "synth.bvh", "--stats")
     assert synth.returncode == 0, synth.stderr
+    # both measure joint speed while speaking vs not the same way, on the same poses and modes
+    speed_line = [ln for ln in synth.stdout.splitlines() if ln.startswith("joint speed: speaking")]
+    assert len(speed_line) == 1 and speed_line[0] in live.stdout, (synth.stdout, live.stdout)
     a, b = read_bvh(tmp_path / "live.bvh").motion, read_bvh(tmp_path / "synth.bvh").motion
     assert a.shape == b.shape and a.shape[0] == 160
     assert np.abs(a - b).max() <= 1e-4

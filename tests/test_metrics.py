@@ -1,5 +1,6 @@
 """Motion metrics on hand-computed cases."""
 import numpy as np
+import pytest
 
 from bodyformer.model import metrics
 
@@ -36,6 +37,20 @@ def test_speaking_speed_ratio_counts_short_and_long_speaking_as_speech():
     assert r["speech_mps"] == 3.0 and r["silence_mps"] == 1.0 and r["ratio"] == 3.0
     only_speech = metrics.speaking_speed_ratio(speed[:4], np.array([1, 1, 2, 2]))
     assert only_speech["silence_mps"] is None and only_speech["ratio"] is None
+
+
+def test_speaking_speed_meter_equals_the_batch_measure():
+    rng = np.random.default_rng(3)
+    pos = np.cumsum(rng.normal(0, 0.01, (200, 5, 3)), axis=0)
+    modes = rng.integers(0, 3, 200)
+    batch = metrics.speaking_speed_ratio(metrics.summed_joint_speed(pos), modes)
+    meter = metrics.SpeakingSpeedMeter()
+    for p, m in zip(pos, modes):
+        meter.add(p, int(m))
+    live = meter.result()
+    for k in ("speech_mps", "silence_mps", "ratio"):
+        assert live[k] == pytest.approx(batch[k], rel=1e-9)
+    assert metrics.SpeakingSpeedMeter().result()["ratio"] is None
 
 
 def test_maje_and_diversity_in_cm():
