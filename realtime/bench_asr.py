@@ -43,14 +43,15 @@ CLIP_GAP_NS = 10 * 1_000_000_000  # virtual silence between clips (separate stre
 MAX_BACKLOG_S = 2.0               # realtime/asr.py AsrWorker default
 TAIL_SILENCE_S = 1.0              # silence fed after each clip, before flush()
 CONDITIONS = ("clean", "noise10", "reverb")  # model/augment.py condition names
-DEFAULT_DATA = Path(__file__).resolve().parents[1] / "corpus" / "bandai-espeak"
+DEFAULT_DATA = Path(__file__).resolve().parents[1] / "corpus" / "bandai-voices"
 
 
 # ---------------------------------------------------------------- command line
 
 def add_arguments(parser) -> None:
     parser.add_argument("--data", default=str(DEFAULT_DATA),
-                        help="corpus folder with manifest.json and wav/ tsv/ (default corpus/bandai-espeak)")
+                        help="corpus folder with manifest.json and wav/ tsv/ "
+                             "(default corpus/bandai-voices, which `make model` builds)")
     parser.add_argument("--split", default="test", help="manifest split to use (default test)")
     parser.add_argument("--backends", default="pocketsphinx,whisper",
                         help="comma-separated recognisers (default pocketsphinx,whisper; vosk is added "
