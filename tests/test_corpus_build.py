@@ -175,6 +175,31 @@ def test_speaking_modes_all_occur(corpora):
     assert min(gaps) < 0.3 and max(gaps) >= 2.0      # joined sentences, and long not-speaking stretches
 
 
+def test_silence_is_calmer_than_speech(corpora):
+    """The corpus must move clearly more while its voice speaks than in its pauses (by the speaking
+    modes heard from its own audio), or a model trained on it cannot learn to."""
+    from bodyformer.model.metrics import speaking_speed_ratio, summed_joint_speed
+    from bodyformer.model.motion.bvh import read_bvh
+    from bodyformer.model.motion.resample import resample_clip
+    from bodyformer.model.motion.skeleton import clip_from_bvh
+    from bodyformer.model.speech.audio import read_wav
+    from bodyformer.model.speech.mel import log_mel
+    from bodyformer.model.speech.modes import causal_modes, voice_activity
+
+    speeds, modes = [], []
+    for ds in (corpora["a"], corpora["c"]):
+        for clip in _manifest(ds)["clips"]:
+            motion = resample_clip(clip_from_bvh(read_bvh(ds / "bvh" / f"{clip['name']}.bvh"), units_m=0.01), 20)
+            speed = summed_joint_speed(motion.positions_m())
+            audio, _ = read_wav(ds / "wav" / f"{clip['name']}.wav")
+            m, _ = causal_modes(voice_activity(log_mel(audio)))
+            n = min(len(speed), len(m))
+            speeds.append(speed[:n])
+            modes.append(np.asarray(m)[:n])
+    r = speaking_speed_ratio(np.concatenate(speeds), np.concatenate(modes))
+    assert r["ratio"] > 2.0, r
+
+
 def test_bad_mocap_folders_are_user_errors(tmp_path, capsys):
     assert main(["corpus", "build", "--mocap", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
     assert "no such mocap folder" in capsys.readouterr().err
