@@ -351,11 +351,11 @@ def lr_factor(step: int, total: int, warmup: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warmup) / span)))
 
 
-def motion_dropout(step: int, warmup: int) -> float:
-    """Motion-input frame dropout: 100 % -> 60 % linearly over the warm-up, then 60 %."""
+def motion_dropout(step: int, warmup: int, end: float = DROPOUT_END) -> float:
+    """Motion-input frame dropout: 100 % -> ``end`` (60 %) linearly over the warm-up, then ``end``."""
     if warmup <= 0 or step >= warmup:
-        return DROPOUT_END
-    return DROPOUT_START + (DROPOUT_END - DROPOUT_START) * step / warmup
+        return end
+    return DROPOUT_START + (end - DROPOUT_START) * step / warmup
 
 
 def _param_groups(model, weight_decay: float):
@@ -392,6 +392,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--augment", type=float, default=0.0, metavar="P",
                         help="augment the speech features of a share P of training crops on the fly "
                              "(rooms, noise, devices, gain in the mel domain: model/augment.py); default 0")
+    parser.add_argument("--motion-dropout", type=float, default=DROPOUT_END, metavar="P",
+                        help="cross-modal stage: share of previous-pose inputs zeroed after the warm-up "
+                             f"(default {DROPOUT_END}, as the paper; 1 makes the decoder rely on speech alone)")
     parser.add_argument("--log-every", type=int, default=10)
     parser.add_argument("--save-every", type=int, default=200)
     parser.add_argument("--no-resume", action="store_true", help="start afresh even if RUN/last.pt exists")
@@ -508,7 +511,8 @@ def _trained_info(args, progress, device, seconds) -> dict:
     return {"stages": dict(progress), "data": str(args.data), "seed": int(args.seed),
             "config": str(args.config), "device": str(device), "seconds": float(seconds),
             "batch_size": int(args.batch_size), "seq_frames": int(args.seq_frames),
-            "augment": float(getattr(args, "augment", 0.0))}
+            "augment": float(getattr(args, "augment", 0.0)),
+            "motion_dropout": float(getattr(args, "motion_dropout", DROPOUT_END))}
 
 
 def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress, resume) -> None:
@@ -570,7 +574,7 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
             la = int(torch.randint(0, cfg.max_lookahead_frames + 1, (1,), generator=gen))
             offsets = torch.randint(0, cfg.max_start_offset, (batch["modes"].shape[0],), generator=gen)
             kl_w = losses.kl_weight(step / steps_per_epoch)
-            p_drop = motion_dropout(step, warmup)
+            p_drop = motion_dropout(step, warmup, float(getattr(args, "motion_dropout", DROPOUT_END)))
             result = runner(batch, stage, la, offsets, gen, p_drop, kl_w)
             loss = result["loss"]
             if not torch.isfinite(loss):

@@ -176,3 +176,5 @@ def test_schedules():
     assert train_mod.motion_dropout(5, 10) == pytest.approx(0.8)
     assert train_mod.motion_dropout(10, 10) == pytest.approx(0.6)
     assert train_mod.motion_dropout(500, 10) == pytest.approx(0.6)
+    assert train_mod.motion_dropout(5, 10, end=1.0) == pytest.approx(1.0)
+    assert train_mod.motion_dropout(500, 10, end=0.9) == pytest.approx(0.9)
