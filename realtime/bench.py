@@ -168,10 +168,7 @@ def stats_ms(values) -> dict:
 
 def histogram_stats_ms(h) -> dict:
     """``stats_ms``' shape from a realtime.histogram.Histogram (bounded memory, for long runs)."""
-    if h.count == 0:
-        return stats_ms([])
-    return {"n": h.count, "p50": _r(h.percentile(50)), "p95": _r(h.percentile(95)),
-            "p99": _r(h.percentile(99)), "mean": _r(h.mean), "max": _r(h.max)}
+    return {k: v if k == "n" or v is None else _r(v) for k, v in h.summary().items()}
 
 
 class TenthsLatency:
