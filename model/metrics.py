@@ -70,8 +70,12 @@ def speaking_speed_ratio(speed: np.ndarray, modes: np.ndarray) -> dict:
     n = min(len(speed), len(modes))
     speed, modes = np.asarray(speed[:n]), np.asarray(modes[:n])
     speech, silence = speed[modes > 0], speed[modes == 0]
-    s = float(speech.mean()) if len(speech) else None
-    q = float(silence.mean()) if len(silence) else None
+    return _speed_ratio(float(speech.sum()), len(speech), float(silence.sum()), len(silence))
+
+
+def _speed_ratio(speech_sum: float, speech_n: int, silence_sum: float, silence_n: int) -> dict:
+    s = speech_sum / speech_n if speech_n else None
+    q = silence_sum / silence_n if silence_n else None
     return {"speech_mps": s, "silence_mps": q, "ratio": s / q if s is not None and q else None}
 
 
@@ -105,9 +109,7 @@ class SpeakingSpeedMeter:
         self._prev = pos_m
 
     def result(self) -> dict:
-        s = self.sums[1] / self.counts[1] if self.counts[1] else None
-        q = self.sums[0] / self.counts[0] if self.counts[0] else None
-        return {"speech_mps": s, "silence_mps": q, "ratio": s / q if s is not None and q else None}
+        return _speed_ratio(self.sums[1], self.counts[1], self.sums[0], self.counts[0])
 
 
 def diversity_cm(pos_a_m: np.ndarray, pos_b_m: np.ndarray) -> float:
