@@ -54,6 +54,9 @@ class ModelConfig:
     max_lookahead_frames: int = 20   # training draws L in 0..max_lookahead_frames
     max_start_offset: int = 2 ** 20  # GPE start offset drawn in [0, this) in training
     mask: str = "streaming"          # "streaming" | "offline" (the paper's whole-clip model)
+    # False: the decoder's previous-pose input is always the zero (mean) pose, in training and at
+    # inference alike, so the motion comes from speech and eta alone (`train --motion-dropout 1`)
+    feed_previous_pose: bool = True
     # ablations
     use_mpe: bool = True
     use_words: bool = True

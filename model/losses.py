@@ -82,9 +82,9 @@ def kl_weight(epoch: float, low: float = KL_LOW, high: float = KL_HIGH,
     return low + (high - low) * phase
 
 
-def total_loss(lg, lm, kl, lambda3: float):
-    """Eq. 10 with lambda1 = 1, lambda2 = 0.3."""
-    return WEIGHT_JOINT * lg + WEIGHT_MAGNITUDE * lm + lambda3 * kl
+def total_loss(lg, lm, kl, lambda3: float, weight_magnitude: float = WEIGHT_MAGNITUDE):
+    """Eq. 10 with lambda1 = 1 and lambda2 = weight_magnitude (0.3 in the paper)."""
+    return WEIGHT_JOINT * lg + weight_magnitude * lm + lambda3 * kl
 
 
 def mask_frames(x, generator: torch.Generator, fraction: float = MASK_FRACTION,

@@ -179,6 +179,8 @@ class StreamingDecoder:
             is_start = torch.ones(1, 1, dtype=torch.bool, device=device)
         else:
             prev = prev_pose.reshape(1, 1, -1)
+            if not m.cfg.feed_previous_pose:          # trained on speech alone: as in training
+                prev = torch.zeros_like(prev)
             is_start = torch.zeros(1, 1, dtype=torch.bool, device=device)
         x = m.embed_motion(prev, frames, is_start) + eta.reshape(1, 1, -1)
         if self.kind == "streaming":

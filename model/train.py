@@ -292,7 +292,7 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
 
 # -- one training step as a module (so DDP sees every stage's forward) ------------------------
 
-def _make_step_module(model):
+def _make_step_module(model, weight_magnitude: float = 0.3):
     import torch
     from bodyformer.model import losses
     from bodyformer.model.bodyformer import Frames
@@ -327,17 +327,18 @@ def _make_step_module(model):
                 pred = m.reconstruct_motion(prev, frames, dec_mask, batch["is_start"])
                 lg = losses.joint_loss(pred, batch["pose"], valid)
                 lm = losses.magnitude_loss(pred, batch["pose"], valid, root_dim=cfg.root_dim)
-                loss = losses.WEIGHT_JOINT * lg + losses.WEIGHT_MAGNITUDE * lm
+                loss = losses.WEIGHT_JOINT * lg + weight_magnitude * lm
                 return {"loss": loss, "lg": lg.detach(), "lm": lm.detach()}
             speech = losses.spec_augment(batch["speech"], gen, mel_dim=cfg.mel_dim)
-            prev, _ = losses.frame_dropout(batch["prev_pose"], gen, p_drop)
+            prev, _ = losses.frame_dropout(batch["prev_pose"], gen,
+                                           p_drop if cfg.feed_previous_pose else 1.0)
             out = m(speech, frames, prev, enc_mask, dec_mask, cross_mask,
                     target_pose=batch["pose"], is_start=batch["is_start"], valid=valid)
             lg = losses.joint_loss(out["pose"], batch["pose"], valid)
             lm = losses.magnitude_loss(out["pose"], batch["pose"], valid, root_dim=cfg.root_dim)
             mu_p, logvar_p = m.prior_params()
             kl = losses.kl_diag(out["mu_q"], out["logvar_q"], mu_p, logvar_p)
-            loss = losses.total_loss(lg, lm, kl, kl_w)
+            loss = losses.total_loss(lg, lm, kl, kl_w, weight_magnitude)
             return {"loss": loss, "lg": lg.detach(), "lm": lm.detach(), "kl": kl.detach()}
 
     return StepModule()
@@ -395,6 +396,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--motion-dropout", type=float, default=DROPOUT_END, metavar="P",
                         help="cross-modal stage: share of previous-pose inputs zeroed after the warm-up "
                              f"(default {DROPOUT_END}, as the paper; 1 makes the decoder rely on speech alone)")
+    parser.add_argument("--init", default=None, metavar="CKPT",
+                        help="start from this checkpoint's weights and config (fine-tuning) instead of "
+                             "random ones; ignored when RUN/last.pt is resumed")
+    parser.add_argument("--magnitude-weight", type=float, default=0.3, metavar="W",
+                        help="weight of the change-magnitude loss (eq. 8) against the joint loss "
+                             "(default 0.3, as the paper)")
     parser.add_argument("--log-every", type=int, default=10)
     parser.add_argument("--save-every", type=int, default=200)
     parser.add_argument("--no-resume", action="store_true", help="start afresh even if RUN/last.pt exists")
@@ -482,10 +489,21 @@ def run(args: argparse.Namespace) -> int:
         if dist_info.main:
             print(f"bodyformer train: resuming from {last} (progress {resume.get('progress', {})})",
                   file=sys.stderr)
+    elif getattr(args, "init", None):
+        ck = load_checkpoint(args.init)
+        model, cfg = ck.model, ck.config
+        if (cfg.pose_dim, cfg.speech_dim) != (data.pose_dim, data.speech_dim):
+            raise UserError(f"{args.init} has pose/speech dims {cfg.pose_dim}/{cfg.speech_dim} "
+                            f"but {args.data} has {data.pose_dim}/{data.speech_dim}.")
+        if dist_info.main:
+            print(f"bodyformer train: starting from the weights of {args.init}", file=sys.stderr)
     else:
         cfg = _build_config(args, data)
         torch.manual_seed(args.seed)
         model = BodyFormer(cfg)
+    if float(getattr(args, "motion_dropout", DROPOUT_END)) >= 1.0 and cfg.feed_previous_pose:
+        cfg = cfg.replace(feed_previous_pose=False)     # inference must not feed poses either
+        model.cfg = cfg
     model.to(device)
     progress = dict(resume.get("progress", {}))
     started = time.time()
@@ -512,7 +530,8 @@ def _trained_info(args, progress, device, seconds) -> dict:
             "config": str(args.config), "device": str(device), "seconds": float(seconds),
             "batch_size": int(args.batch_size), "seq_frames": int(args.seq_frames),
             "augment": float(getattr(args, "augment", 0.0)),
-            "motion_dropout": float(getattr(args, "motion_dropout", DROPOUT_END))}
+            "motion_dropout": float(getattr(args, "motion_dropout", DROPOUT_END)),
+            "magnitude_weight": float(getattr(args, "magnitude_weight", 0.3))}
 
 
 def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress, resume) -> None:
@@ -542,7 +561,8 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
     warmup = int(args.warmup * total) if args.warmup < 1 else int(args.warmup)
     base_lr = args.lr if args.lr is not None else STAGE_LR[stage]
 
-    step_module = _make_step_module(model).to(device)
+    step_module = _make_step_module(model, float(getattr(args, "magnitude_weight", losses.WEIGHT_MAGNITUDE)))
+    step_module.to(device)
     runner = step_module
     if dist_info.world > 1:
         from torch.nn.parallel import DistributedDataParallel

@@ -167,3 +167,26 @@ def test_eta_is_drawn_at_start_and_every_ns_to_ss_change():
     m = tiny_model()
     etas = eta_schedule(m, modes, seed=4)
     assert torch.equal(etas[2], etas[5]) and not torch.equal(etas[1], etas[2])
+
+
+def test_a_speech_only_decoder_is_fed_no_poses_at_inference_as_in_training():
+    """feed_previous_pose=False (`train --motion-dropout 1`): cached decoding equals the full pass
+    with every previous pose zero, and it does not equal the pass fed the generated poses."""
+    m = tiny_model(feed_previous_pose=False)
+    T = W + 9
+    speech, modes, tprime = inputs(T)
+    out = generate(m, speech, modes, tprime, seed=3, lookahead=0)
+    frames = Frames.make(torch.tensor(modes), torch.tensor(tprime), 0)
+    enc, dec, cross = sequence_masks(T, "streaming", W, 0)
+    is_start = torch.zeros(1, T, dtype=torch.bool)
+    is_start[0, 0] = True
+    eta = eta_schedule(m, modes, seed=3)[None]
+    fed = torch.zeros(1, T, POSE_DIM)
+    fed[0, 1:] = torch.tensor(out[:-1])
+    with torch.no_grad():
+        zero = m(torch.tensor(speech)[None], frames, torch.zeros(1, T, POSE_DIM), enc, dec, cross,
+                 eta=eta, is_start=is_start)["pose"][0].numpy()
+        with_poses = m(torch.tensor(speech)[None], frames, fed, enc, dec, cross,
+                       eta=eta, is_start=is_start)["pose"][0].numpy()
+    assert np.abs(zero - out).max() <= 1e-4
+    assert np.abs(with_poses - out).max() > 1e-2

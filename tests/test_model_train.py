@@ -178,3 +178,31 @@ def test_schedules():
     assert train_mod.motion_dropout(500, 10) == pytest.approx(0.6)
     assert train_mod.motion_dropout(5, 10, end=1.0) == pytest.approx(1.0)
     assert train_mod.motion_dropout(500, 10, end=0.9) == pytest.approx(0.9)
+
+
+def test_fine_tuning_from_weights_and_a_speech_only_decoder(cache, tiny_config, tmp_path):
+    """--init starts from a checkpoint's weights with fresh progress; --motion-dropout 1 records
+    feed_previous_pose=False so that inference feeds no poses either; --magnitude-weight is kept."""
+    from bodyformer.model.checkpoint import load_checkpoint
+    base = tmp_path / "base"
+    assert train_mod.run(make_args(cache, base, config=tiny_config, stage="crossmodal", steps=3,
+                                   batch_size=4, seq_frames=32, device="cpu")) == 0
+    start = load_checkpoint(base / "model.pt")
+    ft = tmp_path / "ft"
+    args = make_args(cache, ft, config=tiny_config, stage="crossmodal", steps=2, batch_size=4,
+                     seq_frames=32, device="cpu", init=str(base / "model.pt"), motion_dropout=1.0,
+                     magnitude_weight=5.0)
+    assert train_mod.run(args) == 0
+    tuned = load_checkpoint(ft / "model.pt")
+    assert start.config.feed_previous_pose and not tuned.config.feed_previous_pose
+    assert tuned.trained["stages"] == {"crossmodal": 2} and tuned.trained["magnitude_weight"] == 5.0
+    import torch
+    from bodyformer.model.bodyformer import BodyFormer
+    torch.manual_seed(1)
+    fresh = BodyFormer(start.config)
+
+    def distance(a, b):
+        with torch.no_grad():
+            return sum(float((p - q).abs().sum()) for p, q in zip(a.parameters(), b.parameters()))
+    # trained on from the start's weights (moved, but far less than a fresh network differs)
+    assert 0.0 < distance(start.model, tuned.model) < 0.2 * distance(start.model, fresh)
