@@ -9,11 +9,16 @@ Conventions
     translation as one more block of root_dim; `include_root=False` leaves it out), the norm of
     the change between consecutive frames; the loss is the squared difference of predicted and
     true change norms, averaged over frame pairs and blocks.
+  - speed_envelope_loss (ours, not in the paper): per frame pair the block change norms summed over
+    the pose (how fast it moves), averaged over a centred 21-frame (~1 s) window; the loss is the
+    squared difference of the predicted and true envelopes. Speech predicts how much a speaker moves
+    over a second far better than the exact pose at each frame, so this term is what teaches a
+    regressor to be lively while speaking and calm in silence (docs/ARCHITECTURE.md, "Objective").
   - kl_diag (eq. 9): KL(q || p) of diagonal Gaussians given as (mu, logvar), summed over the
     latent dimensions, averaged over the batch.
   - kl_weight: the cyclical annealing of lambda3 (Fu et al. 2019): rises linearly from 0.2 to 3
     over 10 epochs, then starts again at 0.2; `epoch` may be fractional (steps / steps_per_epoch).
-  - total = 1 * Lg + 0.3 * Lm + lambda3 * KL (eq. 10).
+  - total = 1 * Lg + 0.3 * Lm + lambda3 * KL (eq. 10), + w_e * Le when the envelope weight w_e > 0.
   - mask_frames (MSM / MMM): 20 % of each sequence's frames are modified (round(0.2 T)); of those,
     10 % (round) are replaced by standard-normal noise and the rest set to zero. No mask token.
   - spec_augment: per sequence, one run of consecutive frames of the audio dims and,
@@ -69,6 +74,31 @@ def magnitude_loss(pred, target, valid=None, root_dim: int = 3, block: int = 6,
     return (d * pair[..., None]).sum() / (pair.sum() * d.shape[-1]).clamp_min(1.0)
 
 
+def speed_envelope(pose, valid=None, root_dim: int = 3, block: int = 6, window_frames: int = 21):
+    """(B, T-1): the summed block change norm of each frame pair (how fast the whole pose moves),
+    averaged over a centred window of window_frames (padding and invalid pairs excluded)."""
+    speed = change_norms(pose, root_dim, block).sum(-1)                          # (B, T-1)
+    w = (torch.ones_like(speed) if valid is None
+         else (valid[:, 1:] & valid[:, :-1]).to(speed.dtype))
+    kernel = torch.ones(1, 1, window_frames, dtype=speed.dtype, device=speed.device)
+    pad = window_frames // 2
+    num = torch.nn.functional.conv1d((speed * w)[:, None], kernel, padding=pad)[:, 0]
+    den = torch.nn.functional.conv1d(w[:, None], kernel, padding=pad)[:, 0]
+    return num / den.clamp_min(1.0), w
+
+
+def speed_envelope_loss(pred, target, valid=None, root_dim: int = 3, block: int = 6,
+                        window_frames: int = 21):
+    """Squared difference of the predicted and true speed envelopes (speed_envelope), averaged
+    over valid frame pairs: how much the pose moves over about a second, not when exactly, which
+    speech does predict (lively while speaking, calm in silence) where a per-frame error cannot."""
+    if pred.shape[1] < 2:
+        return pred.sum() * 0.0
+    e_pred, w = speed_envelope(pred, valid, root_dim, block, window_frames)
+    e_true, _ = speed_envelope(target, valid, root_dim, block, window_frames)
+    return (((e_pred - e_true) ** 2) * w).sum() / w.sum().clamp_min(1.0)
+
+
 def kl_diag(mu_q, logvar_q, mu_p, logvar_p):
     """Eq. 9: KL(N(mu_q, e^logvar_q) || N(mu_p, e^logvar_p)), summed over dims, mean over batch."""
     kl = 0.5 * (logvar_p - logvar_q + (logvar_q.exp() + (mu_q - mu_p) ** 2) / logvar_p.exp() - 1.0)
@@ -82,9 +112,12 @@ def kl_weight(epoch: float, low: float = KL_LOW, high: float = KL_HIGH,
     return low + (high - low) * phase
 
 
-def total_loss(lg, lm, kl, lambda3: float, weight_magnitude: float = WEIGHT_MAGNITUDE):
-    """Eq. 10 with lambda1 = 1 and lambda2 = weight_magnitude (0.3 in the paper)."""
-    return WEIGHT_JOINT * lg + weight_magnitude * lm + lambda3 * kl
+def total_loss(lg, lm, kl, lambda3: float, weight_magnitude: float = WEIGHT_MAGNITUDE,
+               le=None, weight_envelope: float = 0.0):
+    """Eq. 10 with lambda1 = 1 and lambda2 = weight_magnitude (0.3 in the paper), plus
+    weight_envelope * le (the speed-envelope loss, ours; 0 = the paper's objective)."""
+    total = WEIGHT_JOINT * lg + weight_magnitude * lm + lambda3 * kl
+    return total if le is None or not weight_envelope else total + weight_envelope * le
 
 
 def mask_frames(x, generator: torch.Generator, fraction: float = MASK_FRACTION,

@@ -292,7 +292,7 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
 
 # -- one training step as a module (so DDP sees every stage's forward) ------------------------
 
-def _make_step_module(model, weight_magnitude: float = 0.3):
+def _make_step_module(model, weight_magnitude: float = 0.3, weight_envelope: float = 0.0):
     import torch
     from bodyformer.model import losses
     from bodyformer.model.bodyformer import Frames
@@ -338,8 +338,10 @@ def _make_step_module(model, weight_magnitude: float = 0.3):
             lm = losses.magnitude_loss(out["pose"], batch["pose"], valid, root_dim=cfg.root_dim)
             mu_p, logvar_p = m.prior_params()
             kl = losses.kl_diag(out["mu_q"], out["logvar_q"], mu_p, logvar_p)
-            loss = losses.total_loss(lg, lm, kl, kl_w, weight_magnitude)
-            return {"loss": loss, "lg": lg.detach(), "lm": lm.detach(), "kl": kl.detach()}
+            le = losses.speed_envelope_loss(out["pose"], batch["pose"], valid, root_dim=cfg.root_dim)
+            loss = losses.total_loss(lg, lm, kl, kl_w, weight_magnitude, le, weight_envelope)
+            return {"loss": loss, "lg": lg.detach(), "lm": lm.detach(), "kl": kl.detach(),
+                    "le": le.detach()}
 
     return StepModule()
 
@@ -402,6 +404,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--magnitude-weight", type=float, default=0.3, metavar="W",
                         help="weight of the change-magnitude loss (eq. 8) against the joint loss "
                              "(default 0.3, as the paper)")
+    parser.add_argument("--envelope-weight", type=float, default=0.0, metavar="W",
+                        help="weight of the speed-envelope loss (how fast the pose moves over ~1 s, "
+                             "losses.speed_envelope_loss; default 0, the paper's objective)")
     parser.add_argument("--log-every", type=int, default=10)
     parser.add_argument("--save-every", type=int, default=200)
     parser.add_argument("--no-resume", action="store_true", help="start afresh even if RUN/last.pt exists")
@@ -531,7 +536,8 @@ def _trained_info(args, progress, device, seconds) -> dict:
             "batch_size": int(args.batch_size), "seq_frames": int(args.seq_frames),
             "augment": float(getattr(args, "augment", 0.0)),
             "motion_dropout": float(getattr(args, "motion_dropout", DROPOUT_END)),
-            "magnitude_weight": float(getattr(args, "magnitude_weight", 0.3))}
+            "magnitude_weight": float(getattr(args, "magnitude_weight", 0.3)),
+            "envelope_weight": float(getattr(args, "envelope_weight", 0.0))}
 
 
 def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress, resume) -> None:
@@ -561,7 +567,8 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
     warmup = int(args.warmup * total) if args.warmup < 1 else int(args.warmup)
     base_lr = args.lr if args.lr is not None else STAGE_LR[stage]
 
-    step_module = _make_step_module(model, float(getattr(args, "magnitude_weight", losses.WEIGHT_MAGNITUDE)))
+    step_module = _make_step_module(model, float(getattr(args, "magnitude_weight", losses.WEIGHT_MAGNITUDE)),
+                                    float(getattr(args, "envelope_weight", 0.0)))
     step_module.to(device)
     runner = step_module
     if dist_info.world > 1:

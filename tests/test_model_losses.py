@@ -101,3 +101,31 @@ def test_frame_dropout_rate():
     assert (out[drop] == 0).all() and (out[~drop] == 1).all()
     out, drop = losses.frame_dropout(pose, torch.Generator().manual_seed(0), 1.0)
     assert drop.all()
+
+
+def test_speed_envelope_loss_rewards_moving_at_the_right_time_not_the_exact_phase():
+    """Motion only in the second half: the same motion shifted in phase costs little, the same
+    motion all through (lively in silence) or none at all (still while speaking) costs much."""
+    T, D = 120, 3 + 6 * 2
+    t = torch.arange(T, dtype=torch.float32)[:, None]
+    speaking = (t >= 60).float()
+
+    def moving(phase, gate):
+        pose = torch.zeros(T, D)
+        pose[:, 3:] = gate * torch.sin(0.5 * t + phase) * torch.linspace(0.5, 1.0, D - 3)
+        return pose[None]
+
+    target = moving(0.0, speaking)
+    shifted = moving(1.7, speaking)
+    always = moving(0.0, torch.ones_like(speaking))
+    still = torch.zeros(1, T, D)
+    assert losses.speed_envelope_loss(target, target).item() == 0.0
+    small = losses.speed_envelope_loss(shifted, target).item()
+    assert small < 0.1 * losses.speed_envelope_loss(always, target).item()
+    assert small < 0.1 * losses.speed_envelope_loss(still, target).item()
+    # the per-frame joint loss cannot tell a phase shift from stillness: it prefers stillness
+    assert losses.joint_loss(still, target) < losses.joint_loss(shifted, target)
+    valid = torch.ones(1, T, dtype=torch.bool)
+    valid[:, 90:] = False            # padding is ignored
+    cut = losses.speed_envelope_loss(always[:, :90], target[:, :90]).item()
+    assert abs(losses.speed_envelope_loss(always, target, valid).item() - cut) < 1e-5
