@@ -10,7 +10,8 @@ Per frame t (20 fps):
     vad_t      StreamingVad on mel_t;  (mode_t, t'_t) = ModeTracker(vad_t)
     words_t    LiveWordView: recognised words on frames not yet fed, predicted words standing in
     x_t        ([mel_t | words_t] - speech_mean) / speech_std
-    pose       StreamingGenerator: pose t leaves once x_{t+L} is in; de-normalised here
+    pose       StreamingGenerator: pose t leaves once x_{t+L} is in; speed-limited
+               (pose_limit.PoseLimiter: no pops at speaking-mode changes), de-normalised here
 
 Words: `add_word(text, start_s, end_s, arrival_frame)` with arrival_frame the (fractional)
 frame at which the word became known (live: the frame being fed when the ASR emitted it;
@@ -28,6 +29,7 @@ from bodyformer.model.speech.audio import FPS
 from bodyformer.model.speech.mel import StreamingMel
 from bodyformer.model.speech.modes import ModeTracker, StreamingVad
 from bodyformer.model.speech.wordview import MAX_PREDICTED, RECOGNITION_DELAY_RANGE_S, LiveWordView
+from bodyformer.model.pose_limit import PoseLimiter
 from bodyformer.model.streaming import StreamingGenerator
 
 # Transcript words are shown as if an ASR had emitted them this long after their end.
@@ -100,6 +102,7 @@ class FramePipeline:
         self.vad = StreamingVad()
         self.modes = ModeTracker()
         self.generator = StreamingGenerator(ckpt.model, self.lookahead, seed=seed, start_frame=start_frame)
+        self.limiter = PoseLimiter(root_dim=ckpt.config.root_dim)
         self.use_words = bool(use_words and ckpt.pca is not None)
         self.featurizer = None
         import threading
@@ -173,7 +176,8 @@ class FramePipeline:
         out = []
         for frame, pose in poses:
             mode = self.frame_modes.popleft() if self.frame_modes else 0
-            out.append(PoseFrame(int(frame), pose.reshape(-1) * self.pose_std + self.pose_mean, int(mode)))
+            pose = self.limiter.push(pose)
+            out.append(PoseFrame(int(frame), pose * self.pose_std + self.pose_mean, int(mode)))
         return out
 
 

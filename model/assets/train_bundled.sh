@@ -9,7 +9,8 @@ BF=${BF:-.venv/bin/bodyformer}
 MOCAP=${MOCAP:-../shared/data/bandai-namco}
 STEPS_SPEECH=${STEPS_SPEECH:-150}
 STEPS_MOTION=${STEPS_MOTION:-400}
-STEPS_CROSS=${STEPS_CROSS:-2000}
+STEPS_CROSS=${STEPS_CROSS:-3000}
+STEPS_ENVELOPE=${STEPS_ENVELOPE:-3000}
 TRAIN_ARGS=${TRAIN_ARGS:---batch-size 16 --seq-frames 120 --save-every 100 --augment 0.5}
 CORPUS=corpus/bandai-voices
 CACHE=cache/bandai-voices
@@ -18,6 +19,11 @@ CACHE=cache/bandai-voices
 $BF prepare $CORPUS --out $CACHE
 $BF train --data $CACHE --out runs/live --stage pretrain-speech --steps "$STEPS_SPEECH" $TRAIN_ARGS --lr 3e-4
 $BF train --data $CACHE --out runs/live --stage pretrain-motion --steps "$STEPS_MOTION" $TRAIN_ARGS --lr 3e-4
-$BF train --data $CACHE --out runs/live --stage crossmodal --steps "$STEPS_CROSS" $TRAIN_ARGS --lr 2e-4
-cp runs/live/model.pt model/assets/bodyformer-live.pt
+# cross-modal training of a speech-only decoder (no previous poses fed, in training or live) ...
+$BF train --data $CACHE --out runs/live --stage crossmodal --steps "$STEPS_CROSS" $TRAIN_ARGS --lr 2e-4 \
+  --motion-dropout 1
+# ... then fine-tuned with the speed-envelope loss: lively while speaking, calm in silence
+$BF train --data $CACHE --out runs/live-envelope --init runs/live/model.pt --stage crossmodal \
+  --steps "$STEPS_ENVELOPE" $TRAIN_ARGS --lr 1e-4 --warmup 50 --motion-dropout 1 --envelope-weight 100
+cp runs/live-envelope/model.pt model/assets/bodyformer-live.pt
 echo "bundled checkpoint: model/assets/bodyformer-live.pt"
