@@ -404,6 +404,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--magnitude-weight", type=float, default=0.3, metavar="W",
                         help="weight of the change-magnitude loss (eq. 8) against the joint loss "
                              "(default 0.3, as the paper)")
+    parser.add_argument("--kl-scale", type=float, default=1.0, metavar="S",
+                        help="multiply the cyclical KL weight (0.2-3, eq. 10) by S; below 1 lets eta "
+                             "carry more of the motion, so seeds differ more (default 1, the paper's)")
     parser.add_argument("--envelope-weight", type=float, default=0.0, metavar="W",
                         help="weight of the speed-envelope loss (how fast the pose moves over ~1 s, "
                              "losses.speed_envelope_loss; default 0, the paper's objective)")
@@ -537,7 +540,8 @@ def _trained_info(args, progress, device, seconds) -> dict:
             "augment": float(getattr(args, "augment", 0.0)),
             "motion_dropout": float(getattr(args, "motion_dropout", DROPOUT_END)),
             "magnitude_weight": float(getattr(args, "magnitude_weight", 0.3)),
-            "envelope_weight": float(getattr(args, "envelope_weight", 0.0))}
+            "envelope_weight": float(getattr(args, "envelope_weight", 0.0)),
+            "kl_scale": float(getattr(args, "kl_scale", 1.0))}
 
 
 def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress, resume) -> None:
@@ -600,7 +604,7 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
                 g["lr"] = lr
             la = int(torch.randint(0, cfg.max_lookahead_frames + 1, (1,), generator=gen))
             offsets = torch.randint(0, cfg.max_start_offset, (batch["modes"].shape[0],), generator=gen)
-            kl_w = losses.kl_weight(step / steps_per_epoch)
+            kl_w = losses.kl_weight(step / steps_per_epoch) * float(getattr(args, "kl_scale", 1.0))
             p_drop = motion_dropout(step, warmup, float(getattr(args, "motion_dropout", DROPOUT_END)))
             result = runner(batch, stage, la, offsets, gen, p_drop, kl_w)
             loss = result["loss"]
