@@ -4,6 +4,8 @@ import json
 
 import numpy as np
 import pytest
+
+from bodyformer.model import losses
 import torch
 
 from bodyformer.model.checkpoint import load_checkpoint
@@ -191,11 +193,16 @@ def test_fine_tuning_from_weights_and_a_speech_only_decoder(cache, tiny_config, 
     ft = tmp_path / "ft"
     args = make_args(cache, ft, config=tiny_config, stage="crossmodal", steps=2, batch_size=4,
                      seq_frames=32, device="cpu", init=str(base / "model.pt"), motion_dropout=1.0,
-                     magnitude_weight=5.0)
+                     magnitude_weight=5.0, envelope_weight=2.0, kl_scale=0.5, log_every=1)
     assert train_mod.run(args) == 0
     tuned = load_checkpoint(ft / "model.pt")
     assert start.config.feed_previous_pose and not tuned.config.feed_previous_pose
     assert tuned.trained["stages"] == {"crossmodal": 2} and tuned.trained["magnitude_weight"] == 5.0
+    rows = read_metrics(ft)
+    spe = rows[0]["step"] / rows[0]["epoch"]
+    assert [r["lambda3"] for r in rows] == pytest.approx([0.5 * losses.kl_weight(r["step"] / spe - 1 / spe)
+                                                          for r in rows], rel=1e-3)
+    assert all(r["le"] > 0 for r in rows)         # the envelope term is computed and logged
     import torch
     from bodyformer.model.bodyformer import BodyFormer
     torch.manual_seed(1)
