@@ -4,10 +4,9 @@ import json
 
 import numpy as np
 import pytest
-
-from bodyformer.model import losses
 import torch
 
+from bodyformer.model import losses
 from bodyformer.model.checkpoint import load_checkpoint
 from bodyformer.model.errors import UserError
 from bodyformer.model import train as train_mod
