@@ -17,6 +17,6 @@ def test_the_bundled_model_moves_more_while_speaking_than_in_the_pauses():
     poses, modes, _ = synth_streaming(ckpt, audio, [], seed=0, lookahead_frames=1, use_words=False)
     assert len(poses) == len(modes) and (modes == 0).sum() > 40 and (modes > 0).sum() > 100
     r = speed_ratio(ckpt, poses, modes)
-    # measured 1.49 (seed 0) on this clip, whose pauses are only 1-1.5 s; the checkpoint bundled before: 0.84
-    assert r["ratio"] > 1.3, r
+    # measured 1.96 (seed 0) on this clip, whose pauses are only 1-1.5 s; the checkpoint bundled before: 0.84
+    assert r["ratio"] > 1.6, r
     assert np.isfinite(poses).all()

@@ -11,6 +11,7 @@ STEPS_SPEECH=${STEPS_SPEECH:-150}
 STEPS_MOTION=${STEPS_MOTION:-400}
 STEPS_CROSS=${STEPS_CROSS:-3000}
 STEPS_ENVELOPE=${STEPS_ENVELOPE:-3000}
+STEPS_ENVELOPE2=${STEPS_ENVELOPE2:-2000}
 TRAIN_ARGS=${TRAIN_ARGS:---batch-size 16 --seq-frames 120 --save-every 100 --augment 0.5}
 CORPUS=corpus/bandai-voices
 CACHE=cache/bandai-voices
@@ -25,5 +26,8 @@ $BF train --data $CACHE --out runs/live --stage crossmodal --steps "$STEPS_CROSS
 # ... then fine-tuned with the speed-envelope loss: lively while speaking, calm in silence
 $BF train --data $CACHE --out runs/live-envelope --init runs/live/model.pt --stage crossmodal \
   --steps "$STEPS_ENVELOPE" $TRAIN_ARGS --lr 1e-4 --warmup 50 --motion-dropout 1 --envelope-weight 100
-cp runs/live-envelope/model.pt model/assets/bodyformer-live.pt
+# ... and once more with the envelope term weighted twice as much
+$BF train --data $CACHE --out runs/live-envelope2 --init runs/live-envelope/model.pt --stage crossmodal \
+  --steps "$STEPS_ENVELOPE2" $TRAIN_ARGS --lr 1e-4 --warmup 50 --motion-dropout 1 --envelope-weight 200
+cp runs/live-envelope2/model.pt model/assets/bodyformer-live.pt
 echo "bundled checkpoint: model/assets/bodyformer-live.pt"
