@@ -25,11 +25,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from bodyformer.model.checkpoint import Checkpoint
+from bodyformer.model.pose_limit import PoseLimiter
 from bodyformer.model.speech.audio import FPS
 from bodyformer.model.speech.mel import StreamingMel
 from bodyformer.model.speech.modes import ModeTracker, StreamingVad
 from bodyformer.model.speech.wordview import MAX_PREDICTED, RECOGNITION_DELAY_RANGE_S, LiveWordView
-from bodyformer.model.pose_limit import PoseLimiter
 from bodyformer.model.streaming import StreamingGenerator
 
 # Transcript words are shown as if an ASR had emitted them this long after their end.

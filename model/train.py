@@ -12,7 +12,10 @@ Stages (`all` runs them in this order; `crossmodal` alone is the "w/o P" ablatio
   crossmodal       everything: 1 * Lg + 0.3 * Lm + lambda3 * KL (cyclical, 0.2 -> 3 over 10 epochs),
                    spec augmentation, motion-input frame dropout annealed 100 % -> 60 % over the
                    warm-up (60 % after it), lookahead L drawn per batch in 0..max_lookahead_frames
-                   (streaming mask; the offline mask ignores L).
+                   (streaming mask; the offline mask ignores L). Ours, off by default:
+                   `--envelope-weight W` adds W * Le (losses.speed_envelope_loss), `--magnitude-weight`
+                   replaces the 0.3, `--kl-scale` scales lambda3, `--motion-dropout 1` trains a
+                   speech-only decoder (config feed_previous_pose=False, kept at inference).
 Every stage: AdamW (0.9, 0.999), weight decay 1e-2 on matrices, linear warm-up then cosine decay,
 its own optimizer; GPE start offset drawn per sequence in [0, 2^20) (Decision 3). Learning rates
 default to the paper's (1e-4 pre-training, 1e-5 cross-modal); --lr sets all stages.
@@ -72,6 +75,8 @@ STD_FLOOR = 1e-6
 # noise into centimetres of jitter on the whole body.
 POSE_STD_FLOOR = 1e-3
 DROPOUT_START, DROPOUT_END = 1.0, 0.6
+# losses.WEIGHT_MAGNITUDE (lambda2 of eq. 10), named here too so that `--help` need not import torch
+PAPER_MAGNITUDE_WEIGHT = 0.3
 WEIGHT_DECAY = 1e-2
 BETAS = (0.9, 0.999)
 
@@ -292,7 +297,8 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
 
 # -- one training step as a module (so DDP sees every stage's forward) ------------------------
 
-def _make_step_module(model, weight_magnitude: float = 0.3, weight_envelope: float = 0.0):
+def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
+                      weight_envelope: float = 0.0):
     import torch
     from bodyformer.model import losses
     from bodyformer.model.bodyformer import Frames
@@ -401,7 +407,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="start from this checkpoint's weights and config (fine-tuning) instead of "
                              "random ones; ignored when RUN/last.pt is resumed")
-    parser.add_argument("--magnitude-weight", type=float, default=0.3, metavar="W",
+    parser.add_argument("--magnitude-weight", type=float, default=PAPER_MAGNITUDE_WEIGHT, metavar="W",
                         help="weight of the change-magnitude loss (eq. 8) against the joint loss "
                              "(default 0.3, as the paper)")
     parser.add_argument("--kl-scale", type=float, default=1.0, metavar="S",
@@ -539,7 +545,7 @@ def _trained_info(args, progress, device, seconds) -> dict:
             "batch_size": int(args.batch_size), "seq_frames": int(args.seq_frames),
             "augment": float(getattr(args, "augment", 0.0)),
             "motion_dropout": float(getattr(args, "motion_dropout", DROPOUT_END)),
-            "magnitude_weight": float(getattr(args, "magnitude_weight", 0.3)),
+            "magnitude_weight": float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
             "envelope_weight": float(getattr(args, "envelope_weight", 0.0)),
             "kl_scale": float(getattr(args, "kl_scale", 1.0))}
 
@@ -571,7 +577,7 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
     warmup = int(args.warmup * total) if args.warmup < 1 else int(args.warmup)
     base_lr = args.lr if args.lr is not None else STAGE_LR[stage]
 
-    step_module = _make_step_module(model, float(getattr(args, "magnitude_weight", losses.WEIGHT_MAGNITUDE)),
+    step_module = _make_step_module(model, float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
                                     float(getattr(args, "envelope_weight", 0.0)))
     step_module.to(device)
     runner = step_module

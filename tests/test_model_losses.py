@@ -129,3 +129,8 @@ def test_speed_envelope_loss_rewards_moving_at_the_right_time_not_the_exact_phas
     valid[:, 90:] = False            # padding is ignored
     cut = losses.speed_envelope_loss(always[:, :90], target[:, :90]).item()
     assert abs(losses.speed_envelope_loss(always, target, valid).item() - cut) < 1e-5
+
+
+def test_the_trainer_default_magnitude_weight_is_the_papers():
+    from bodyformer.model import train
+    assert train.PAPER_MAGNITUDE_WEIGHT == losses.WEIGHT_MAGNITUDE == 0.3
