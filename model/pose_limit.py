@@ -36,11 +36,16 @@ def step_size(a: np.ndarray, b: np.ndarray, root_dim: int = 3, block: int = 6) -
 def limit_step(prev: np.ndarray, new: np.ndarray, max_step: float = MAX_STEP,
                root_dim: int = 3, block: int = 6) -> np.ndarray:
     """new, or the point on the way from prev to new whose step is max_step."""
+    return _limited(prev, new, max_step, root_dim, block)[0]
+
+
+def _limited(prev, new, max_step, root_dim, block) -> tuple[np.ndarray, bool]:
+    new = np.asarray(new, np.float32)
     size = step_size(prev, new, root_dim, block)
     if size <= max_step:
-        return np.asarray(new, np.float32)
+        return new, False
     prev = np.asarray(prev, np.float32)
-    return prev + (np.asarray(new, np.float32) - prev) * np.float32(max_step / size)
+    return prev + (new - prev) * np.float32(max_step / size), True
 
 
 class PoseLimiter:
@@ -56,8 +61,8 @@ class PoseLimiter:
     def push(self, pose: np.ndarray) -> np.ndarray:
         pose = np.asarray(pose, np.float32).reshape(-1)
         out = pose
-        if self.last is not None and step_size(self.last, pose, self.root_dim, self.block) > self.max_step:
-            out = limit_step(self.last, pose, self.max_step, self.root_dim, self.block)
-            self.limited_frames += 1
+        if self.last is not None:
+            out, limited = _limited(self.last, pose, self.max_step, self.root_dim, self.block)
+            self.limited_frames += int(limited)
         self.last = out
         return out
