@@ -480,6 +480,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.batch_size < 1 or args.seq_frames < 2:
         raise UserError("--batch-size must be >= 1 and --seq-frames >= 2.")
+    for flag in ("magnitude_weight", "envelope_weight", "kl_scale"):
+        if float(getattr(args, flag, 0.0)) < 0:
+            raise UserError(f"--{flag.replace('_', '-')} must be >= 0 (a negative weight rewards the error).")
     dist_info = _setup_distributed()
     device = _pick_device(args.device, dist_info)
     data = TrainingData.load(args.data, speech_view=args.speech_view or

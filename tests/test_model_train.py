@@ -111,6 +111,9 @@ def test_bad_caches_are_user_errors(tmp_path):
     args = make_args(tmp_path / "c", tmp_path / "run", steps=1)
     with pytest.raises(UserError, match="no training clips"):
         train_mod.run(args)
+    for flag in ("magnitude_weight", "envelope_weight", "kl_scale"):
+        with pytest.raises(UserError, match="must be >= 0"):
+            train_mod.run(make_args(tmp_path / "c", tmp_path / "run", steps=1, **{flag: -1.0}))
     (tmp_path / "c" / "meta.json").write_text("{broken")
     with pytest.raises(UserError, match="cannot read"):
         TrainingData.load(tmp_path / "c")
