@@ -16,6 +16,9 @@ Stages (`all` runs them in this order; `crossmodal` alone is the "w/o P" ablatio
                    `--envelope-weight W` adds W * Le (losses.speed_envelope_loss), `--magnitude-weight`
                    replaces the 0.3, `--kl-scale` scales lambda3, `--motion-dropout 1` trains a
                    speech-only decoder (config feed_previous_pose=False, kept at inference).
+`--init CKPT` fine-tunes from a checkpoint's weights and config with fresh progress; `--mask` then
+changes its masks (a streaming model fine-tuned into the offline one), and `--motion-dropout` below
+1 makes a speech-only checkpoint read previous poses again.
 Every stage: AdamW (0.9, 0.999), weight decay 1e-2 on matrices, linear warm-up then cosine decay,
 its own optimizer; GPE start offset drawn per sequence in [0, 2^20) (Decision 3). Learning rates
 default to the paper's (1e-4 pre-training, 1e-5 cross-modal); --lr sets all stages.
@@ -406,7 +409,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"(default {DROPOUT_END}, as the paper; 1 makes the decoder rely on speech alone)")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="start from this checkpoint's weights and config (fine-tuning) instead of "
-                             "random ones; ignored when RUN/last.pt is resumed")
+                             "random ones (--mask may change its masks); ignored when RUN/last.pt is resumed")
     parser.add_argument("--magnitude-weight", type=float, default=PAPER_MAGNITUDE_WEIGHT, metavar="W",
                         help="weight of the change-magnitude loss (eq. 8) against the joint loss "
                              "(default 0.3, as the paper)")
@@ -518,8 +521,15 @@ def run(args: argparse.Namespace) -> int:
         cfg = _build_config(args, data)
         torch.manual_seed(args.seed)
         model = BodyFormer(cfg)
-    if float(getattr(args, "motion_dropout", DROPOUT_END)) >= 1.0 and cfg.feed_previous_pose:
+    if getattr(args, "init", None) and not resume and args.mask and args.mask != cfg.mask:
+        cfg = cfg.replace(mask=args.mask)               # same weights, other attention masks
+        model.cfg = cfg
+    speech_only = float(getattr(args, "motion_dropout", DROPOUT_END)) >= 1.0
+    if speech_only and cfg.feed_previous_pose:
         cfg = cfg.replace(feed_previous_pose=False)     # inference must not feed poses either
+        model.cfg = cfg
+    elif not speech_only and not cfg.feed_previous_pose and getattr(args, "init", None) and not resume:
+        cfg = cfg.replace(feed_previous_pose=True)      # fine-tuning a speech-only model to read poses
         model.cfg = cfg
     model.to(device)
     progress = dict(resume.get("progress", {}))

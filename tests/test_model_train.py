@@ -215,3 +215,25 @@ def test_fine_tuning_from_weights_and_a_speech_only_decoder(cache, tiny_config, 
             return sum(float((p - q).abs().sum()) for p, q in zip(a.parameters(), b.parameters()))
     # trained on from the start's weights (moved, but far less than a fresh network differs)
     assert 0.0 < distance(start.model, tuned.model) < 0.2 * distance(start.model, fresh)
+
+
+def test_fine_tuning_can_change_the_masks_and_turn_pose_feeding_back_on(cache, tiny_config, tmp_path):
+    """--init with --mask offline trains the same weights under the whole-clip masks; --init of a
+    speech-only checkpoint with --motion-dropout below 1 feeds previous poses again."""
+    from bodyformer.model.checkpoint import load_checkpoint
+    speech_only = tmp_path / "speech-only"
+    assert train_mod.run(make_args(cache, speech_only, config=tiny_config, stage="crossmodal", steps=2,
+                                   batch_size=4, seq_frames=32, device="cpu", motion_dropout=1.0)) == 0
+    base = load_checkpoint(speech_only / "model.pt")
+    assert base.config.mask == "streaming" and not base.config.feed_previous_pose
+    offline = tmp_path / "offline"
+    assert train_mod.run(make_args(cache, offline, stage="crossmodal", steps=2, batch_size=4, seq_frames=32,
+                                   device="cpu", init=str(speech_only / "model.pt"), mask="offline",
+                                   motion_dropout=1.0)) == 0
+    tuned = load_checkpoint(offline / "model.pt")
+    assert tuned.config.mask == "offline" and not tuned.config.feed_previous_pose
+    assert tuned.config.replace(mask="streaming") == base.config
+    fed = tmp_path / "fed"
+    assert train_mod.run(make_args(cache, fed, stage="crossmodal", steps=2, batch_size=4, seq_frames=32,
+                                   device="cpu", init=str(speech_only / "model.pt"), motion_dropout=0.8)) == 0
+    assert load_checkpoint(fed / "model.pt").config.feed_previous_pose

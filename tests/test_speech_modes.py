@@ -41,6 +41,18 @@ def test_hangover_counts_towards_segment_length():
     assert modes.tolist() == [SS] * 40 + [LS] + [NS] * 2
 
 
+def test_pause_up_to_one_second_keeps_the_turn_long():
+    # 45 voiced frames (LS from the 41st), 6 hangover frames, 20 NS frames (1 s): the turn goes on
+    modes, tp = causal_modes(_vad("1" * 45 + "0" * 26 + "111"))
+    assert modes.tolist() == [SS] * 40 + [LS] * 11 + [NS] * 20 + [LS] * 3
+    assert tp[-3:].tolist() == [0, 1, 2]
+
+
+def test_pause_over_one_second_starts_a_new_short_turn():
+    modes, _ = causal_modes(_vad("1" * 45 + "0" * 27 + "111"))
+    assert modes.tolist() == [SS] * 40 + [LS] * 11 + [NS] * 21 + [SS] * 3
+
+
 def test_tprime_cap():
     modes, tp = causal_modes(_vad("0" * 250))
     assert np.all(modes == NS)

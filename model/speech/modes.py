@@ -24,8 +24,14 @@ least ``SPEECH_OVER_FLOOR_DB`` above a floor that follows the level down at once
 
 **Causal modes** (``causal_modes``, ``ModeTracker``): speech begins at the first voiced frame and
 ends after ``HANGOVER_FRAMES`` = 6 frames (300 ms) of silence; those hangover frames are still speech
-(so the label never looks ahead). A speech segment is SS for its first ``LONG_AFTER_FRAMES`` = 40
-frames (2 s) and LS from then on; everything else is NS. t' counts frames since the current label
+(so the label never looks ahead). Everything outside speech is NS. Speech segments whose pause
+between them (counted from the end of the hangover) is at most ``TURN_GAP_FRAMES`` = 20 frames (1 s)
+belong to one speaking *turn*; a turn is SS for its first ``LONG_AFTER_FRAMES`` = 40 speech frames
+(2 s) and LS from then on. The turn rule was chosen by measurement (docs/RESULTS.md, "Speaking
+modes"): without it every comma pause of 0.3-0.5 s (Piper's are about 0.35 s) restarted SS, and a
+pause just under or just over 300 ms then split the heard and the transcript's labels for 2 s, so
+that NS/SS/LS frame accuracy on Piper speech was 83 % clean and 62 % at 10 dB SNR (with it: 98 % /
+93 %). t' counts frames since the current label
 began (0 on the label's first frame), restarts at every label change (SS->LS included) and stops at
 ``TPRIME_CAP`` = 200.
 
@@ -44,6 +50,7 @@ NS, SS, LS = 0, 1, 2
 MODE_NAMES = ("NS", "SS", "LS")
 
 HANGOVER_FRAMES = 6  # 300 ms at 20 fps
+TURN_GAP_FRAMES = 20  # 1 s: a shorter pause does not end the speaking turn (SS/LS counting)
 LONG_AFTER_FRAMES = 40  # 2 s
 TPRIME_CAP = 200
 
@@ -146,7 +153,8 @@ class ModeTracker:
     def __init__(self):
         self.in_speech = False
         self.silent_run = 0  # silent frames since the last voiced frame, inside a segment
-        self.segment_frames = 0  # frames of the current speech segment so far
+        self.turn_frames = 0  # speech frames of the current speaking turn so far
+        self.pause_frames = TURN_GAP_FRAMES + 1  # NS frames since the last segment ended
         self.mode = None
         self.tprime = 0
 
@@ -154,16 +162,19 @@ class ModeTracker:
         if voiced:
             if not self.in_speech:
                 self.in_speech = True
-                self.segment_frames = 0
+                if self.pause_frames > TURN_GAP_FRAMES:
+                    self.turn_frames = 0          # a new turn
             self.silent_run = 0
         elif self.in_speech:
             self.silent_run += 1
             if self.silent_run > HANGOVER_FRAMES:
                 self.in_speech = False
+                self.pause_frames = 0
         if self.in_speech:
-            self.segment_frames += 1
-            mode = SS if self.segment_frames <= LONG_AFTER_FRAMES else LS
+            self.turn_frames += 1
+            mode = SS if self.turn_frames <= LONG_AFTER_FRAMES else LS
         else:
+            self.pause_frames = min(self.pause_frames + 1, TURN_GAP_FRAMES + 1)
             mode = NS
         self.tprime = 0 if mode != self.mode else min(self.tprime + 1, TPRIME_CAP)
         self.mode = mode
