@@ -89,3 +89,25 @@ def test_comparison_table_on_a_tiny_corpus(tmp_path, clip):
     row = result["detectors"]["subband (now)"]
     assert set(row) == {"clean", "reverb"} and row["clean"]["mode_acc"] >= 0.9
     assert "| subband (now) |" in V.format_table(result)
+
+
+def test_mode_rule_sweep_scores_each_rule_per_engine(tmp_path, clip):
+    """--mode-rules: the heard and the true speech of each clip through other hangover / turn-gap
+    rules, one accuracy per condition and speech engine; the chosen rule agrees on a clean clip."""
+    from bodyformer.model.speech.audio import write_wav
+    from bodyformer.model.speech.transcripts import write_tsv
+
+    audio, words = clip
+    for sub in ("wav", "tsv"):
+        (tmp_path / sub).mkdir()
+    write_wav(tmp_path / "wav" / "test_0000.wav", audio)
+    write_tsv(tmp_path / "tsv" / "test_0000.tsv", words)
+    (tmp_path / "manifest.json").write_text('{"clips": [{"name": "test_0000", "split": "test", "tts": "espeak"}]}')
+    result = V.mode_rule_sweep(tmp_path, [(6, 0), (6, 20)], conditions=("clean", "pink10"))
+    assert set(result["rules"]) == {"6:0", "6:20"}
+    for row in result["rules"].values():
+        assert set(row) == {"clean/espeak", "pink10/espeak"}
+        assert all(0.0 <= v <= 1.0 for v in row.values())
+    assert result["rules"]["6:20"]["clean/espeak"] >= 0.9
+    assert "| 6:20 |" in V.format_rule_table(result)
+    assert V.main(["--data", str(tmp_path), "--mode-rules", "6"]) == 2     # a bad rule: one line, exit 2

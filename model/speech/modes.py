@@ -150,11 +150,13 @@ def voice_activity(audio_or_log_mel: np.ndarray) -> np.ndarray:
 class ModeTracker:
     """Sans-I/O causal mode rule: push one frame's voice activity, get (mode, t')."""
 
-    def __init__(self):
+    def __init__(self, hangover_frames: int = HANGOVER_FRAMES, turn_gap_frames: int = TURN_GAP_FRAMES):
+        self.hangover_frames = int(hangover_frames)
+        self.turn_gap_frames = int(turn_gap_frames)
         self.in_speech = False
         self.silent_run = 0  # silent frames since the last voiced frame, inside a segment
         self.turn_frames = 0  # speech frames of the current speaking turn so far
-        self.pause_frames = TURN_GAP_FRAMES + 1  # NS frames since the last segment ended
+        self.pause_frames = self.turn_gap_frames + 1  # NS frames since the last segment ended
         self.mode = None
         self.tprime = 0
 
@@ -162,29 +164,32 @@ class ModeTracker:
         if voiced:
             if not self.in_speech:
                 self.in_speech = True
-                if self.pause_frames > TURN_GAP_FRAMES:
+                if self.pause_frames > self.turn_gap_frames:
                     self.turn_frames = 0          # a new turn
             self.silent_run = 0
         elif self.in_speech:
             self.silent_run += 1
-            if self.silent_run > HANGOVER_FRAMES:
+            if self.silent_run > self.hangover_frames:
                 self.in_speech = False
                 self.pause_frames = 0
         if self.in_speech:
             self.turn_frames += 1
             mode = SS if self.turn_frames <= LONG_AFTER_FRAMES else LS
         else:
-            self.pause_frames = min(self.pause_frames + 1, TURN_GAP_FRAMES + 1)
+            self.pause_frames = min(self.pause_frames + 1, self.turn_gap_frames + 1)
             mode = NS
         self.tprime = 0 if mode != self.mode else min(self.tprime + 1, TPRIME_CAP)
         self.mode = mode
         return mode, self.tprime
 
 
-def causal_modes(vad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(modes int8[F] with 0=NS 1=SS 2=LS, t' int64[F]) from per-frame voice activity."""
+def causal_modes(vad: np.ndarray, hangover_frames: int = HANGOVER_FRAMES,
+                 turn_gap_frames: int = TURN_GAP_FRAMES) -> tuple[np.ndarray, np.ndarray]:
+    """(modes int8[F] with 0=NS 1=SS 2=LS, t' int64[F]) from per-frame voice activity.
+    The two rule constants are parameters only for the measurement that chose them
+    (vad_compare ``--mode-rules``); everything else uses the defaults."""
     vad = np.asarray(vad, dtype=bool).reshape(-1)
-    tracker = ModeTracker()
+    tracker = ModeTracker(hangover_frames, turn_gap_frames)
     modes = np.zeros(vad.size, np.int8)
     tprime = np.zeros(vad.size, np.int64)
     for k, v in enumerate(vad):

@@ -1,6 +1,7 @@
 """Voice activity for the speaking modes, compared on corpus audio: clean, noisy, reverberant.
 
     python -m bodyformer.model.speech.vad_compare --data corpus/bandai-espeak [--split test] [--json]
+    python -m bodyformer.model.speech.vad_compare --data corpus/bandai-voices --mode-rules 6:0,6:20
 
 Ground truth per clip: speech frames = the 20 fps frames that the transcript's word spans overlap
 (``words.word_frame_span``); ground-truth modes = ``causal_modes`` of those frames, so the same 300 ms
@@ -182,6 +183,53 @@ def compare(data: Path, split: str = "test", conditions=DEFAULT_CONDITIONS, max_
             "conditions": list(conditions), "detectors": table}
 
 
+def mode_rule_sweep(data: Path, rules, split: str = "test", conditions=("clean", "pink10", "reverb", "telephone"),
+                    max_clips: int | None = None, seed: int = 0) -> dict:
+    """NS/SS/LS frame accuracy of the project's detector under other mode rules.
+
+    ``rules``: (hangover_frames, turn_gap_frames) pairs for ``modes.causal_modes``; truth and detector
+    go through the same rule. Accuracies are reported per speech engine of the corpus manifest."""
+    from bodyformer.model.speech.audio import load_audio_16k
+    from bodyformer.model.speech.mel import log_mel
+    from bodyformer.model.speech.modes import causal_modes, voice_activity
+    from bodyformer.model.speech.transcripts import read_transcript
+
+    data = Path(data)
+    names = _clips(data, split, max_clips)
+    engine = {c["name"]: c.get("tts", "espeak") for c in json.loads((data / "manifest.json").read_text())["clips"]}
+    audio = {n: load_audio_16k(data / "wav" / f"{n}.wav") for n in names}
+    heard: list = []
+    for ci, name in enumerate(names):
+        words = read_transcript(data / "tsv" / f"{name}.tsv")
+        others = [audio[m] for m in names if m != name] or [audio[name]]
+        for cond in conditions:
+            vad = np.asarray(voice_activity(log_mel(condition_audio(audio[name], cond, seed * 1000 + ci, others))), bool)
+            truth = truth_speech(words, len(vad))
+            n = min(len(vad), len(truth))
+            heard.append((engine[name], cond, vad[:n], truth[:n]))
+    table: dict = {}
+    for hangover, gap in rules:
+        row = table.setdefault(f"{hangover}:{gap}", {})
+        for tts, cond, vad, truth in heard:
+            pm, _ = causal_modes(vad, hangover, gap)
+            tm, _ = causal_modes(truth, hangover, gap)
+            acc = row.setdefault(f"{cond}/{tts}", [0, 0])
+            acc[0] += int(np.sum(pm == tm))
+            acc[1] += len(pm)
+        for key, (ok, total) in row.items():
+            row[key] = round(ok / total, 4)
+    return {"data": str(data), "split": split, "clips": len(names), "rules": table}
+
+
+def format_rule_table(result: dict) -> str:
+    cols = list(next(iter(result["rules"].values())))
+    lines = [f"NS/SS/LS frame accuracy, subband detector, {result['clips']} clips, split {result['split']}",
+             "| hangover:turn gap (frames) | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for rule, row in result["rules"].items():
+        lines.append(f"| {rule} | " + " | ".join(f"{100 * row[c]:.1f}" for c in cols) + " |")
+    return "\n".join(lines)
+
+
 def format_table(result: dict) -> str:
     conds = result["conditions"]
     lines = [f"NS/SS/LS frame accuracy (speech/silence accuracy), {result['clips']} clips, "
@@ -204,9 +252,24 @@ def main(argv=None) -> int:
     p.add_argument("--conditions", default=",".join(DEFAULT_CONDITIONS))
     p.add_argument("--max-clips", type=int, default=None)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--mode-rules", default=None, metavar="H:G,...",
+                   help="instead: the subband detector's mode accuracy under these mode rules "
+                        "(hangover:turn-gap frames, e.g. 6:0,6:20), per speech engine")
     args = p.parse_args(argv)
+    conditions = [c for c in args.conditions.split(",") if c]
     try:
-        result = compare(args.data, args.split, [c for c in args.conditions.split(",") if c], args.max_clips)
+        if args.mode_rules:
+            try:
+                rules = [tuple(int(v) for v in r.split(":")) for r in args.mode_rules.split(",") if r]
+                assert rules and all(len(r) == 2 and min(r) >= 0 for r in rules)
+            except (ValueError, AssertionError):
+                raise UserError("--mode-rules takes hangover:turn-gap pairs of frames, e.g. 6:0,6:20") from None
+            if args.conditions == ",".join(DEFAULT_CONDITIONS):
+                conditions = ["clean", "pink10", "reverb", "telephone"]
+            result = mode_rule_sweep(args.data, rules, args.split, conditions, args.max_clips)
+            print(json.dumps(result, indent=1) if args.json else format_rule_table(result))
+            return 0
+        result = compare(args.data, args.split, conditions, args.max_clips)
     except UserError as e:
         print(f"vad_compare: error: {e}")
         return 2
