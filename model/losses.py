@@ -4,7 +4,8 @@ Conventions
   - Poses are (B, T, D) in the model's normalised space, D = root_dim + 6 J.
   - `valid` (B, T) bool marks real frames of padded batches (None: all real).
   - joint_loss (eq. 7): the squared error summed over the pose vector, averaged over frames
-    (and batch), literally (1/T) sum_t ||y_hat_t - y*_t||^2.
+    (and batch), literally (1/T) sum_t ||y_hat_t - y*_t||^2; optionally per-dimension weighted
+    (`train --joint-space raw`: `raw_space_weights`, ours).
   - magnitude_loss (eq. 8): for every block z_{t,j} (each joint's 6D rotation, and the root
     translation as one more block of root_dim; `include_root=False` leaves it out), the norm of
     the change between consecutive frames; the loss is the squared difference of predicted and
@@ -42,11 +43,23 @@ def _frame_weights(valid, shape, device):
     return valid.to(device=device, dtype=torch.float32)
 
 
-def joint_loss(pred, target, valid=None):
-    """Eq. 7: mean over (valid) frames of the squared error summed over the pose vector."""
-    per_frame = ((pred - target) ** 2).sum(-1)                         # (B, T)
+def joint_loss(pred, target, valid=None, dim_weights=None):
+    """Eq. 7: mean over (valid) frames of the squared error summed over the pose vector.
+    dim_weights (D,), optional: each dimension's squared error is multiplied by its weight
+    (`raw_space_weights`: the error as in the un-normalised pose space)."""
+    sq = (pred - target) ** 2
+    per_frame = (sq * dim_weights).sum(-1) if dim_weights is not None else sq.sum(-1)   # (B, T)
     w = _frame_weights(valid, per_frame.shape, per_frame.device)
     return (per_frame * w).sum() / w.sum().clamp_min(1.0)
+
+
+def raw_space_weights(pose_std) -> torch.Tensor:
+    """(D,) weights std_d^2 / mean(std^2): the squared error of normalised poses weighted so that it
+    is the raw pose space's error (rotations as they are, not z-scored), at the same average scale.
+    With z-scored poses a toe that barely moves weighs as much as an upper arm; in the raw space
+    the arms and the head, which carry the gestures, dominate."""
+    var = torch.as_tensor(pose_std, dtype=torch.float32) ** 2
+    return var / var.mean()
 
 
 def pose_blocks(pose, root_dim: int = 3, block: int = 6, include_root: bool = True):

@@ -14,7 +14,8 @@ Stages (`all` runs them in this order; `crossmodal` alone is the "w/o P" ablatio
                    warm-up (60 % after it), lookahead L drawn per batch in 0..max_lookahead_frames
                    (streaming mask; the offline mask ignores L). Ours, off by default:
                    `--envelope-weight W` adds W * Le (losses.speed_envelope_loss), `--magnitude-weight`
-                   replaces the 0.3, `--kl-scale` scales lambda3, `--motion-dropout 1` trains a
+                   replaces the 0.3, `--kl-scale` scales lambda3, `--joint-space raw` weights Lg's
+                   dimensions by their variance (losses.raw_space_weights), `--motion-dropout 1` trains a
                    speech-only decoder (config feed_previous_pose=False, kept at inference).
 `--init CKPT` fine-tunes from a checkpoint's weights and config with fresh progress; `--mask` then
 changes its masks (a streaming model fine-tuned into the offline one), and `--motion-dropout` below
@@ -301,7 +302,7 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
 # -- one training step as a module (so DDP sees every stage's forward) ------------------------
 
 def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
-                      weight_envelope: float = 0.0):
+                      weight_envelope: float = 0.0, joint_dim_weights=None):
     import torch
     from bodyformer.model import losses
     from bodyformer.model.bodyformer import Frames
@@ -311,6 +312,8 @@ def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
         def __init__(self):
             super().__init__()
             self.model = model
+            self.register_buffer("joint_w", None if joint_dim_weights is None
+                                 else torch.as_tensor(joint_dim_weights, dtype=torch.float32))
 
         def forward(self, batch, stage: str, lookahead: int, offsets, gen, p_drop: float, kl_w: float):
             m, cfg = self.model, self.model.cfg
@@ -343,7 +346,7 @@ def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
                                            p_drop if cfg.feed_previous_pose else 1.0)
             out = m(speech, frames, prev, enc_mask, dec_mask, cross_mask,
                     target_pose=batch["pose"], is_start=batch["is_start"], valid=valid)
-            lg = losses.joint_loss(out["pose"], batch["pose"], valid)
+            lg = losses.joint_loss(out["pose"], batch["pose"], valid, self.joint_w)
             lm = losses.magnitude_loss(out["pose"], batch["pose"], valid, root_dim=cfg.root_dim)
             mu_p, logvar_p = m.prior_params()
             kl = losses.kl_diag(out["mu_q"], out["logvar_q"], mu_p, logvar_p)
@@ -419,6 +422,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--envelope-weight", type=float, default=0.0, metavar="W",
                         help="weight of the speed-envelope loss (how fast the pose moves over ~1 s, "
                              "losses.speed_envelope_loss; default 0, the paper's objective)")
+    parser.add_argument("--joint-space", choices=("normalised", "raw"), default="normalised",
+                        help="cross-modal joint loss on z-scored poses (the default; every pose dimension "
+                             "weighs the same) or in the raw pose space (dimensions weighted by their "
+                             "variance, so the arms and head that gesture dominate; losses.raw_space_weights)")
     parser.add_argument("--log-every", type=int, default=10)
     parser.add_argument("--save-every", type=int, default=200)
     parser.add_argument("--no-resume", action="store_true", help="start afresh even if RUN/last.pt exists")
@@ -560,7 +567,8 @@ def _trained_info(args, progress, device, seconds) -> dict:
             "motion_dropout": float(getattr(args, "motion_dropout", DROPOUT_END)),
             "magnitude_weight": float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
             "envelope_weight": float(getattr(args, "envelope_weight", 0.0)),
-            "kl_scale": float(getattr(args, "kl_scale", 1.0))}
+            "kl_scale": float(getattr(args, "kl_scale", 1.0)),
+            "joint_space": str(getattr(args, "joint_space", "normalised"))}
 
 
 def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress, resume) -> None:
@@ -590,8 +598,10 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
     warmup = int(args.warmup * total) if args.warmup < 1 else int(args.warmup)
     base_lr = args.lr if args.lr is not None else STAGE_LR[stage]
 
+    joint_w = (losses.raw_space_weights(data.pose_std)
+               if getattr(args, "joint_space", "normalised") == "raw" else None)
     step_module = _make_step_module(model, float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
-                                    float(getattr(args, "envelope_weight", 0.0)))
+                                    float(getattr(args, "envelope_weight", 0.0)), joint_w)
     step_module.to(device)
     runner = step_module
     if dist_info.world > 1:

@@ -134,3 +134,16 @@ def test_speed_envelope_loss_rewards_moving_at_the_right_time_not_the_exact_phas
 def test_the_trainer_default_magnitude_weight_is_the_papers():
     from bodyformer.model import train
     assert train.PAPER_MAGNITUDE_WEIGHT == losses.WEIGHT_MAGNITUDE == 0.3
+
+
+def test_raw_space_weights_make_the_joint_loss_the_raw_pose_error_at_the_same_scale():
+    std = torch.tensor([0.5, 0.1, 0.002, 0.2])
+    w = losses.raw_space_weights(std)
+    assert float(w.mean()) == pytest.approx(1.0)
+    pred = torch.tensor([[[1.0, -2.0, 3.0, 0.5]]])
+    target = torch.zeros_like(pred)
+    raw_error = float((((pred - target) * std) ** 2).sum())          # de-normalised squared error
+    assert float(losses.joint_loss(pred, target, None, w)) == pytest.approx(raw_error / float((std ** 2).mean()))
+    # the barely moving dimension (a toe) hardly counts any more; unweighted it counts as much as the rest
+    assert float(losses.joint_loss(pred[..., 2:3] * 0 + 3.0, target[..., 2:3], None, w[2:3])) < 1e-3 * 9.0
+    assert float(losses.joint_loss(pred, target)) == pytest.approx(1 + 4 + 9 + 0.25)

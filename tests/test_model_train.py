@@ -235,5 +235,8 @@ def test_fine_tuning_can_change_the_masks_and_turn_pose_feeding_back_on(cache, t
     assert tuned.config.replace(mask="streaming") == base.config
     fed = tmp_path / "fed"
     assert train_mod.run(make_args(cache, fed, stage="crossmodal", steps=2, batch_size=4, seq_frames=32,
-                                   device="cpu", init=str(speech_only / "model.pt"), motion_dropout=0.8)) == 0
-    assert load_checkpoint(fed / "model.pt").config.feed_previous_pose
+                                   device="cpu", init=str(speech_only / "model.pt"), motion_dropout=0.8,
+                                   joint_space="raw")) == 0
+    fed_ck = load_checkpoint(fed / "model.pt")
+    assert fed_ck.config.feed_previous_pose and fed_ck.trained["joint_space"] == "raw"
+    assert all(np.isfinite(r["lg"]) for r in read_metrics(fed))
