@@ -75,16 +75,20 @@ def test_webrtc_detector_frames_line_up_with_model_frames(clip):
     assert mode_acc >= 0.85
 
 
-def test_comparison_table_on_a_tiny_corpus(tmp_path, clip):
+def _one_clip_corpus(folder, clip, manifest_clip: str) -> None:
     from bodyformer.model.speech.audio import write_wav
     from bodyformer.model.speech.transcripts import write_tsv
 
     audio, words = clip
     for sub in ("wav", "tsv"):
-        (tmp_path / sub).mkdir()
-    write_wav(tmp_path / "wav" / "test_0000.wav", audio)
-    write_tsv(tmp_path / "tsv" / "test_0000.tsv", words)
-    (tmp_path / "manifest.json").write_text('{"clips": [{"name": "test_0000", "split": "test"}]}')
+        (folder / sub).mkdir()
+    write_wav(folder / "wav" / "test_0000.wav", audio)
+    write_tsv(folder / "tsv" / "test_0000.tsv", words)
+    (folder / "manifest.json").write_text('{"clips": [' + manifest_clip + ']}')
+
+
+def test_comparison_table_on_a_tiny_corpus(tmp_path, clip):
+    _one_clip_corpus(tmp_path, clip, '{"name": "test_0000", "split": "test"}')
     result = V.compare(tmp_path, "test", conditions=("clean", "reverb"))
     row = result["detectors"]["subband (now)"]
     assert set(row) == {"clean", "reverb"} and row["clean"]["mode_acc"] >= 0.9
@@ -94,15 +98,7 @@ def test_comparison_table_on_a_tiny_corpus(tmp_path, clip):
 def test_mode_rule_sweep_scores_each_rule_per_engine(tmp_path, clip):
     """--mode-rules: the heard and the true speech of each clip through other hangover / turn-gap
     rules, one accuracy per condition and speech engine; the chosen rule agrees on a clean clip."""
-    from bodyformer.model.speech.audio import write_wav
-    from bodyformer.model.speech.transcripts import write_tsv
-
-    audio, words = clip
-    for sub in ("wav", "tsv"):
-        (tmp_path / sub).mkdir()
-    write_wav(tmp_path / "wav" / "test_0000.wav", audio)
-    write_tsv(tmp_path / "tsv" / "test_0000.tsv", words)
-    (tmp_path / "manifest.json").write_text('{"clips": [{"name": "test_0000", "split": "test", "tts": "espeak"}]}')
+    _one_clip_corpus(tmp_path, clip, '{"name": "test_0000", "split": "test", "tts": "espeak"}')
     result = V.mode_rule_sweep(tmp_path, [(6, 0), (6, 20)], conditions=("clean", "pink10"))
     assert set(result["rules"]) == {"6:0", "6:20"}
     for row in result["rules"].values():

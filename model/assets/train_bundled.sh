@@ -12,6 +12,7 @@ STEPS_MOTION=${STEPS_MOTION:-400}
 STEPS_CROSS=${STEPS_CROSS:-3000}
 STEPS_ENVELOPE=${STEPS_ENVELOPE:-3000}
 STEPS_ENVELOPE2=${STEPS_ENVELOPE2:-2000}
+STEPS_ENVELOPE3=${STEPS_ENVELOPE3:-4000}
 TRAIN_ARGS=${TRAIN_ARGS:---batch-size 16 --seq-frames 120 --save-every 100 --augment 0.5}
 CORPUS=corpus/bandai-voices
 CACHE=cache/bandai-voices
@@ -29,5 +30,9 @@ $BF train --data $CACHE --out runs/live-envelope --init runs/live/model.pt --sta
 # ... and once more with the envelope term weighted twice as much
 $BF train --data $CACHE --out runs/live-envelope2 --init runs/live-envelope/model.pt --stage crossmodal \
   --steps "$STEPS_ENVELOPE2" $TRAIN_ARGS --lr 1e-4 --warmup 50 --motion-dropout 1 --envelope-weight 200
-cp runs/live-envelope2/model.pt model/assets/bodyformer-live.pt
+# ... and 4,000 steps more at that weight (for the bundled file: after the speaking-turn mode rule,
+# on the re-prepared cache; earlier stages of the bundled file had the per-segment rule)
+$BF train --data $CACHE --out runs/live-envelope3 --init runs/live-envelope2/model.pt --stage crossmodal \
+  --steps "$STEPS_ENVELOPE3" $TRAIN_ARGS --lr 1e-4 --warmup 50 --motion-dropout 1 --envelope-weight 200
+cp runs/live-envelope3/model.pt model/assets/bodyformer-live.pt
 echo "bundled checkpoint: model/assets/bodyformer-live.pt"
