@@ -97,6 +97,7 @@ class TrainingData:
     speech_std: np.ndarray
     pca: dict | None = None             # {"mean", "components"}
     skeleton: dict = field(default_factory=dict)
+    speech_view: str = "live"           # which word view `clips` hold ("live" or "offline")
 
     def __post_init__(self):
         self.pose_std = np.maximum(np.asarray(self.pose_std, np.float32), POSE_STD_FLOOR).astype(np.float32)
@@ -156,7 +157,9 @@ class TrainingData:
             raise UserError(f"{npz_path} lacks the array {exc}; rebuild the cache.") from None
         except (OSError, ValueError) as exc:
             raise UserError(f"{npz_path} cannot be read ({exc}); rebuild the cache.") from None
-        data = cls(clips=clips, pca=pca, skeleton=meta.get("skeleton") or {}, **stats)
+        if speech_view == "offline" and not any(k.endswith("_speech_offline") for k in files):
+            speech_view = "live"                  # a cache without the offline view: what was read
+        data = cls(clips=clips, pca=pca, skeleton=meta.get("skeleton") or {}, speech_view=speech_view, **stats)
         for c in data.clips:
             if c["has_pose"] and c["pose"].shape[1] != data.pose_dim:
                 raise UserError(f"{npz_path}: clip {c['name']!r} has pose dim {c['pose'].shape[1]}, "
@@ -495,15 +498,15 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(f"--{flag.replace('_', '-')} must be >= 0 (a negative weight rewards the error).")
     dist_info = _setup_distributed()
     device = _pick_device(args.device, dist_info)
-    data = TrainingData.load(args.data, speech_view=args.speech_view or
-                             ("offline" if args.mask == "offline" else "live"))
+    out = Path(args.out)
+    last = out / "last.pt"
+    speech_view = args.speech_view or ("offline" if _run_mask(args, last) == "offline" else "live")
+    data = TrainingData.load(args.data, speech_view=speech_view)
     if not data.clips:
         raise UserError(f"{args.data} holds no training clips (split 'train'); nothing to train on.")
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stages = list(STAGES) if args.stage == "all" else [args.stage]
 
-    last = out / "last.pt"
     resume = {}
     if last.exists() and not args.no_resume:
         ck = load_checkpoint(last)
@@ -546,7 +549,7 @@ def run(args: argparse.Namespace) -> int:
         resume = {}
     if dist_info.main:
         from bodyformer.model.checkpoint import save_checkpoint
-        trained = _trained_info(args, progress, device, time.time() - started)
+        trained = _trained_info(args, progress, device, time.time() - started, data.speech_view)
         save_checkpoint(out / "model.pt", model, cfg, data.stats(), data.pca, data.skeleton,
                         trained=trained)
         plot_losses(out / "metrics.jsonl", out / "loss.png")
@@ -559,8 +562,22 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _trained_info(args, progress, device, seconds) -> dict:
-    return {"stages": dict(progress), "data": str(args.data), "seed": int(args.seed),
+def _run_mask(args, last: Path) -> str | None:
+    """The masks this run trains with: --mask, else those of the checkpoint it resumes or starts
+    from (so that fine-tuning an offline model reads the offline word view without being told)."""
+    if args.mask:
+        return args.mask
+    resumed = last.exists() and not args.no_resume
+    source = last if resumed else Path(args.init) if getattr(args, "init", None) else None
+    if source is None:
+        return None
+    from bodyformer.model.checkpoint import read_checkpoint_dict
+    config = read_checkpoint_dict(source).get("config")
+    return config.get("mask") if isinstance(config, dict) else None
+
+
+def _trained_info(args, progress, device, seconds, speech_view: str = "live") -> dict:
+    return {"stages": dict(progress), "data": str(args.data), "seed": int(args.seed), "speech_view": speech_view,
             "config": str(args.config), "device": str(device), "seconds": float(seconds),
             "batch_size": int(args.batch_size), "seq_frames": int(args.seq_frames),
             "augment": float(getattr(args, "augment", 0.0)),
@@ -662,7 +679,8 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
             if dist_info.main and (step % args.save_every == 0 or step == total):
                 progress[stage] = step
                 save_checkpoint(out / "last.pt", model, cfg, data.stats(), data.pca, data.skeleton,
-                                trained=_trained_info(args, progress, device, time.time() - t0),
+                                trained=_trained_info(args, progress, device, time.time() - t0,
+                                                      data.speech_view),
                                 extra={"resume": {"progress": dict(progress), "stage": stage,
                                                   "optimizer": opt.state_dict()}})
         epoch += 1

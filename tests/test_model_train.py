@@ -233,6 +233,15 @@ def test_fine_tuning_can_change_the_masks_and_turn_pose_feeding_back_on(cache, t
     tuned = load_checkpoint(offline / "model.pt")
     assert tuned.config.mask == "offline" and not tuned.config.feed_previous_pose
     assert tuned.config.replace(mask="streaming") == base.config
+    # fine-tuning that offline model again without --mask keeps its masks and reads its word view
+    again = tmp_path / "offline-again"
+    assert train_mod.run(make_args(cache, again, stage="crossmodal", steps=1, batch_size=4, seq_frames=32,
+                                   device="cpu", init=str(offline / "model.pt"), motion_dropout=1.0)) == 0
+    again_ck = load_checkpoint(again / "model.pt")
+    assert again_ck.config.mask == "offline"
+    assert again_ck.trained["speech_view"] == "live"    # what was read: this cache has no offline view
+    assert train_mod._run_mask(make_args(cache, again, init=str(offline / "model.pt")), again / "none.pt") == "offline"
+    assert train_mod._run_mask(make_args(cache, again), again / "none.pt") is None
     fed = tmp_path / "fed"
     assert train_mod.run(make_args(cache, fed, stage="crossmodal", steps=2, batch_size=4, seq_frames=32,
                                    device="cpu", init=str(speech_only / "model.pt"), motion_dropout=0.8,
