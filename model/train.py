@@ -390,7 +390,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stage", default="all", choices=(*STAGES, "all"))
     parser.add_argument("--config", default="live", help="live, paper, or a JSON file of ModelConfig fields")
     parser.add_argument("--mask", choices=("streaming", "offline"), default=None,
-                        help="attention masks (default: the config's, streaming)")
+                        help="attention masks (default: those of the checkpoint the run resumes or "
+                             "starts from with --init, else the config's, streaming)")
     parser.add_argument("--speech-view", choices=("live", "offline"), default=None,
                         help="word features as the live word track shows them (default for the streaming "
                              "mask) or every word on its frames (default for --mask offline)")
