@@ -31,9 +31,8 @@ belong to one speaking *turn*; a turn is SS for its first ``LONG_AFTER_FRAMES`` 
 modes"): without it every comma pause of 0.3-0.5 s (Piper's are about 0.35 s) restarted SS, and a
 pause just under or just over 300 ms then split the heard and the transcript's labels for 2 s, so
 that NS/SS/LS frame accuracy on Piper speech was 83 % clean and 62 % at 10 dB SNR (with it: 98 % /
-93 %). t' counts frames since the current label
-began (0 on the label's first frame), restarts at every label change (SS->LS included) and stops at
-``TPRIME_CAP`` = 200.
+93 %). t' counts frames since the current label began (0 on the label's first frame), restarts at
+every label change (SS->LS included) and stops at ``TPRIME_CAP`` = 200.
 
 **Offline modes** (``offline_modes``, the paper's appendix A): sentences come from the transcript: a
 sentence ends at a word ending in ``.``, ``?`` or ``!`` or where the next word starts ``gap_s``
@@ -153,10 +152,10 @@ class ModeTracker:
     def __init__(self, hangover_frames: int = HANGOVER_FRAMES, turn_gap_frames: int = TURN_GAP_FRAMES):
         self.hangover_frames = int(hangover_frames)
         self.turn_gap_frames = int(turn_gap_frames)
+        self.new_turn_after = self.hangover_frames + self.turn_gap_frames  # silent frames
         self.in_speech = False
-        self.silent_run = 0  # silent frames since the last voiced frame, inside a segment
+        self.silent_run = self.new_turn_after + 1  # silent frames since the last voiced one (capped)
         self.turn_frames = 0  # speech frames of the current speaking turn so far
-        self.pause_frames = self.turn_gap_frames + 1  # NS frames since the last segment ended
         self.mode = None
         self.tprime = 0
 
@@ -164,19 +163,17 @@ class ModeTracker:
         if voiced:
             if not self.in_speech:
                 self.in_speech = True
-                if self.pause_frames > self.turn_gap_frames:
+                if self.silent_run > self.new_turn_after:
                     self.turn_frames = 0          # a new turn
             self.silent_run = 0
-        elif self.in_speech:
-            self.silent_run += 1
+        else:
+            self.silent_run = min(self.silent_run + 1, self.new_turn_after + 1)
             if self.silent_run > self.hangover_frames:
                 self.in_speech = False
-                self.pause_frames = 0
         if self.in_speech:
             self.turn_frames += 1
             mode = SS if self.turn_frames <= LONG_AFTER_FRAMES else LS
         else:
-            self.pause_frames = min(self.pause_frames + 1, self.turn_gap_frames + 1)
             mode = NS
         self.tprime = 0 if mode != self.mode else min(self.tprime + 1, TPRIME_CAP)
         self.mode = mode
