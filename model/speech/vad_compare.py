@@ -136,40 +136,47 @@ def _clips(data: Path, split: str, max_clips: int | None):
     return clips[:max_clips] if max_clips else clips
 
 
+def _conditioned_clips(data: Path, names: list[str], conditions, seed: int):
+    """(clip name, condition, its audio under the condition, its transcript words) for every clip
+    and condition; babble comes from the other clips, the degradation is seeded per clip."""
+    from bodyformer.model.speech.audio import load_audio_16k
+    from bodyformer.model.speech.transcripts import read_transcript
+
+    audio = {n: load_audio_16k(data / "wav" / f"{n}.wav") for n in names}
+    for ci, name in enumerate(names):
+        words = read_transcript(data / "tsv" / f"{name}.tsv")
+        others = [audio[m] for m in names if m != name] or [audio[name]]
+        for cond in conditions:
+            yield name, cond, condition_audio(audio[name], cond, seed * 1000 + ci, others), words
+
+
 def compare(data: Path, split: str = "test", conditions=DEFAULT_CONDITIONS, max_clips: int | None = None,
             seed: int = 0) -> dict:
-    from bodyformer.model.speech.audio import load_audio_16k
     from bodyformer.model.speech.mel import log_mel
-    from bodyformer.model.speech.transcripts import read_transcript
 
     data = Path(data)
     names = _clips(data, split, max_clips)
-    audio = {n: load_audio_16k(data / "wav" / f"{n}.wav") for n in names}
-    words = {n: read_transcript(data / "tsv" / f"{n}.tsv") for n in names}
     dets = detectors()
     total: dict = {}
     audio_s = 0.0
-    for ci, name in enumerate(names):
-        others = [audio[m] for m in names if m != name] or [audio[name]]
-        for cond in conditions:
-            x = condition_audio(audio[name], cond, seed * 1000 + ci, others)
+    for name, cond, x, words in _conditioned_clips(data, names, conditions, seed):
+        t0 = time.process_time()
+        mel = log_mel(x)
+        mel_s = time.process_time() - t0
+        truth = truth_speech(words, len(mel))
+        if cond == "clean":
+            audio_s += len(x) / SAMPLE_RATE_HZ
+        for det, (kind, fn) in dets.items():
             t0 = time.process_time()
-            mel = log_mel(x)
-            mel_s = time.process_time() - t0
-            truth = truth_speech(words[name], len(mel))
-            if cond == "clean":
-                audio_s += len(x) / SAMPLE_RATE_HZ
-            for det, (kind, fn) in dets.items():
-                t0 = time.process_time()
-                vad = fn(mel if kind == "mel" else x)
-                cost = time.process_time() - t0
-                s = frame_scores(vad, truth)
-                acc = total.setdefault(det, {}).setdefault(cond, {"frames": 0, "speech_correct": 0,
-                                                                  "mode_correct": 0, "cpu_s": 0.0, "mel_cpu_s": 0.0})
-                for k in ("frames", "speech_correct", "mode_correct"):
-                    acc[k] += s[k]
-                acc["cpu_s"] += cost
-                acc["mel_cpu_s"] += mel_s if kind == "mel" else 0.0
+            vad = fn(mel if kind == "mel" else x)
+            cost = time.process_time() - t0
+            s = frame_scores(vad, truth)
+            acc = total.setdefault(det, {}).setdefault(cond, {"frames": 0, "speech_correct": 0,
+                                                              "mode_correct": 0, "cpu_s": 0.0, "mel_cpu_s": 0.0})
+            for k in ("frames", "speech_correct", "mode_correct"):
+                acc[k] += s[k]
+            acc["cpu_s"] += cost
+            acc["mel_cpu_s"] += mel_s if kind == "mel" else 0.0
     table = {}
     for det, conds in total.items():
         table[det] = {}
@@ -189,24 +196,18 @@ def mode_rule_sweep(data: Path, rules, split: str = "test", conditions=("clean",
 
     ``rules``: (hangover_frames, turn_gap_frames) pairs for ``modes.causal_modes``; truth and detector
     go through the same rule. Accuracies are reported per speech engine of the corpus manifest."""
-    from bodyformer.model.speech.audio import load_audio_16k
     from bodyformer.model.speech.mel import log_mel
     from bodyformer.model.speech.modes import causal_modes, voice_activity
-    from bodyformer.model.speech.transcripts import read_transcript
 
     data = Path(data)
     names = _clips(data, split, max_clips)
     engine = {c["name"]: c.get("tts", "espeak") for c in json.loads((data / "manifest.json").read_text())["clips"]}
-    audio = {n: load_audio_16k(data / "wav" / f"{n}.wav") for n in names}
     heard: list = []
-    for ci, name in enumerate(names):
-        words = read_transcript(data / "tsv" / f"{name}.tsv")
-        others = [audio[m] for m in names if m != name] or [audio[name]]
-        for cond in conditions:
-            vad = np.asarray(voice_activity(log_mel(condition_audio(audio[name], cond, seed * 1000 + ci, others))), bool)
-            truth = truth_speech(words, len(vad))
-            n = min(len(vad), len(truth))
-            heard.append((engine[name], cond, vad[:n], truth[:n]))
+    for name, cond, x, words in _conditioned_clips(data, names, conditions, seed):
+        vad = np.asarray(voice_activity(log_mel(x)), bool)
+        truth = truth_speech(words, len(vad))
+        n = min(len(vad), len(truth))
+        heard.append((engine[name], cond, vad[:n], truth[:n]))
     table: dict = {}
     for hangover, gap in rules:
         row = table.setdefault(f"{hangover}:{gap}", {})
