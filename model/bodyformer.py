@@ -20,8 +20,10 @@ Conventions
   - Decoder position t takes the previous pose y_{t-1} (shifted by one) and predicts y_t;
     where there is no previous pose (`is_start`), a learned start vector stands in for the
     projected pose. Position t embeds with frame t's (t, mode, t').
-  - Masks are boolean, True = may attend, shape (Tq, Tk) or (B, Tq, Tk); they are built in
-    `streaming.py`. Every layer exposes its keys/values so that `streaming.py` can cache them.
+  - Masks are boolean, True = may attend, shape (Tq, Tk) or (B, Tq, Tk); with
+    `cfg.relative_bias` they are float instead, (1 or B, heads, Tq, Tk): 0 - slope_h * |i - j|
+    where allowed, -inf elsewhere (`relative_slopes`). Both are built in `streaming.py`.
+    Every layer exposes its keys/values so that `streaming.py` can cache them.
   - Transformer layers are pre-LayerNorm (with a final LayerNorm), a stable form of the
     vanilla transformer for small data; the set transformer's MAB is eq. 4-5 as written (post-LN).
   - Ablations zero the input dims they remove (audio = dims [0, mel_dim), words = the rest),
@@ -40,6 +42,13 @@ from bodyformer.model.config import ModelConfig
 
 SINUSOID_BASE = 10000.0
 LOGVAR_RANGE = (-12.0, 8.0)
+
+
+def relative_slopes(n_heads: int) -> torch.Tensor:
+    """(n_heads,) ALiBi slopes per frame of distance: 2^(-8 (h+1) / n_heads). With 4 heads:
+    1/4, 1/16, 1/64, 1/256, i.e. heads that look about 0.2 s, 0.8 s, 3 s and 13 s around a frame."""
+    h = torch.arange(1, n_heads + 1, dtype=torch.float32)
+    return torch.pow(2.0, -8.0 * h / n_heads)
 
 
 class Frames(NamedTuple):
@@ -134,7 +143,7 @@ class Attention(nn.Module):
     def forward(self, x_q, k, v, mask=None):
         q = self._split(self.q(x_q))
         if mask is not None and mask.dim() == 3:
-            mask = mask[:, None]                  # broadcast over heads
+            mask = mask[:, None]                  # boolean (B, Tq, Tk): broadcast over heads
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask,
                                            dropout_p=self.dropout if self.training else 0.0)
         B, h, n, dh = y.shape
@@ -261,6 +270,8 @@ class BodyFormer(nn.Module):
         h = self.emb_scale * x
         if self.mpe is not None:
             h = h + self.mpe(frames.tprime, frames.mode)
+        if not self.cfg.use_gpe:                  # positions by distance only (relative_bias)
+            return norm(h)
         origin = frames.t[:, :1] if self.training else None
         return norm(h) + self.gpe(frames.t, origin=origin)
 
@@ -300,6 +311,10 @@ class BodyFormer(nn.Module):
     def posterior_params(self, pose, frames: Frames, valid=None):
         """q(eta | phi(y)) from the target motion sequence: (mu, logvar), each (B, d)."""
         return self.posterior(self.embed_motion(pose, frames), valid)
+
+    def attention_slopes(self) -> torch.Tensor | None:
+        """The relative-bias slopes of this network's attention heads (None without the bias)."""
+        return relative_slopes(self.cfg.n_heads) if self.cfg.relative_bias else None
 
     def prior_params(self):
         return self.prior_mu, self.prior_logvar.clamp(*LOGVAR_RANGE)

@@ -57,6 +57,16 @@ class ModelConfig:
     # False: the decoder's previous-pose input is always the zero (mean) pose, in training and at
     # inference alike, so the motion comes from speech and eta alone (`train --motion-dropout 1`)
     feed_previous_pose: bool = True
+    # True: every attention layer of the encoder and decoder subtracts slope_h * |i - j| (frames)
+    # from head h's scores (Press et al. 2022, "ALiBi"; bodyformer.relative_slopes), so attention
+    # prefers nearby frames: the sinusoids alone left the trained attention uniform over the clip
+    # (docs/RESULTS.md, "Attention that could not find a word"). False in older checkpoints.
+    relative_bias: bool = False
+    # False: no GPE added to the embeddings; positions come from the relative bias (and MPE's t').
+    # With start offsets drawn in [0, 2^20) every GPE frequency has a random phase per sequence, so
+    # GPE added a full-rank vector of norm 8 (against the LayerNorm output's 11) that the network
+    # saw as noise at every token (docs/RESULTS.md, "Attention that could not find a word").
+    use_gpe: bool = True
     # ablations
     use_mpe: bool = True
     use_words: bool = True
@@ -75,6 +85,8 @@ class ModelConfig:
             problems.append("d_model must be even (sin/cos pairs)")
         if self.d_model % self.n_heads or self.d_model % self.n_set_heads:
             problems.append("d_model must be divisible by n_heads and n_set_heads")
+        if not self.use_gpe and not self.relative_bias:
+            problems.append("use_gpe False needs relative_bias True (else nothing tells positions apart)")
         if self.mask not in MASKS:
             problems.append(f"mask must be one of {MASKS}, not {self.mask!r}")
         if not 0 <= self.mel_dim <= self.speech_dim:
@@ -120,7 +132,7 @@ CONFIGS: dict[str, dict] = {
     "paper": dict(d_model=512, n_heads=8, n_set_heads=8, n_enc_layers=6, n_dec_layers=6,
                   d_ff=2048, dropout=0.1),
     "live": dict(d_model=128, n_heads=4, n_set_heads=4, n_enc_layers=3, n_dec_layers=3,
-                 d_ff=256, dropout=0.1),
+                 d_ff=256, dropout=0.1, relative_bias=True, use_gpe=False),
 }
 
 

@@ -8,6 +8,8 @@ Masks (boolean, True = may attend; query frame i, key frame j; W = window, L = l
                 decoder self-attention  j <= i
                 decoder cross-attention all j
 So pose t can be emitted as soon as encoder state t+L exists: latency = L + 1 frames + compute.
+With the config's `relative_bias`, every mask is float instead: head h adds -slope_h * |i - j| to
+an allowed key's score and -inf to a hidden one (bodyformer.relative_slopes); the band is the same.
 
 Caching: every encoder layer keeps the keys/values of its last W-1 frames; every decoder layer keeps
 its self-attention keys/values of the last W-1 poses and the cross-attention keys/values of the
@@ -38,38 +40,54 @@ from bodyformer.model.bodyformer import BodyFormer, Frames
 
 # -- masks -----------------------------------------------------------------------------------
 
-def band_mask(q_idx: torch.Tensor, k_idx: torch.Tensor, past: int | None, future: int | None):
-    """(Tq, Tk) bool: key j allowed for query i when i - past <= j <= i + future (None: unbounded)."""
+def band_mask(q_idx: torch.Tensor, k_idx: torch.Tensor, past: int | None, future: int | None,
+              slopes: torch.Tensor | None = None):
+    """(Tq, Tk) bool: key j allowed for query i when i - past <= j <= i + future (None: unbounded).
+
+    With `slopes` (H,): the float mask (1, H, Tq, Tk) of the same band, -slope_h * |i - j| inside
+    and -inf outside."""
     diff = k_idx[None, :] - q_idx[:, None]
     allowed = torch.ones_like(diff, dtype=torch.bool)
     if past is not None:
         allowed &= diff >= -past
     if future is not None:
         allowed &= diff <= future
-    return allowed
+    if slopes is None:
+        return allowed
+    bias = -slopes.to(diff.device)[:, None, None] * diff.abs().to(torch.float32)[None]
+    return bias.masked_fill(~allowed[None], float("-inf"))[None]
+
+
+def hide_keys(mask: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
+    """Apply a (B, Tq, Tk) bool `keys` (True = may attend) to a bool (Tq, Tk) or float
+    (1, H, Tq, Tk) mask -> (B, Tq, Tk) bool or (B, H, Tq, Tk) float."""
+    if mask.dtype == torch.bool:
+        return mask[None] & keys
+    return mask.masked_fill(~keys[:, None], float("-inf"))
 
 
 def sequence_masks(n_frames: int, kind: str, window: int, lookahead: int,
-                   valid: torch.Tensor | None = None, device=None):
-    """(encoder self, decoder self, decoder cross) masks for a whole sequence of n_frames.
+                   valid: torch.Tensor | None = None, device=None, slopes: torch.Tensor | None = None):
+    """(encoder self, decoder self, decoder cross) masks for a whole sequence of n_frames
+    (float masks with the relative bias when `slopes` is given, see the module docstring).
 
     `valid` (B, T) marks real frames of padded batches: padded keys are hidden from every
     other query (a padded frame still sees itself, so no row is empty)."""
     idx = torch.arange(n_frames, device=device)
     if kind == "streaming":
-        enc = band_mask(idx, idx, window - 1, 0)
-        dec = band_mask(idx, idx, window - 1, 0)
-        cross = band_mask(idx, idx, window - 1, lookahead)
+        enc = band_mask(idx, idx, window - 1, 0, slopes)
+        dec = band_mask(idx, idx, window - 1, 0, slopes)
+        cross = band_mask(idx, idx, window - 1, lookahead, slopes)
     elif kind == "offline":
-        enc = band_mask(idx, idx, None, None)
-        dec = band_mask(idx, idx, None, 0)
-        cross = band_mask(idx, idx, None, None)
+        enc = band_mask(idx, idx, None, None, slopes)
+        dec = band_mask(idx, idx, None, 0, slopes)
+        cross = band_mask(idx, idx, None, None, slopes)
     else:
         raise ValueError(f"unknown mask kind {kind!r}")
     if valid is not None:
         eye = torch.eye(n_frames, dtype=torch.bool, device=device)
         keys = valid[:, None, :] | eye[None]
-        enc, dec, cross = enc[None] & keys, dec[None] & keys, cross[None] & keys
+        enc, dec, cross = hide_keys(enc, keys), hide_keys(dec, keys), hide_keys(cross, keys)
     return enc, dec, cross
 
 
@@ -133,7 +151,7 @@ class StreamingEncoder:
         past = 0 if self.caches[0] is None else self.caches[0][0].shape[2]
         q_idx = torch.arange(self.n, self.n + C)
         k_idx = torch.arange(self.n - past, self.n + C)
-        mask = band_mask(q_idx, k_idx, self.window - 1, 0).to(speech.device)
+        mask = band_mask(q_idx, k_idx, self.window - 1, 0, m.attention_slopes()).to(speech.device)
         x = m.embed_speech(speech[None], frames)
         for i, layer in enumerate(m.enc_layers):
             x, new_kv = layer(x, mask, past_kv=self.caches[i])
@@ -183,15 +201,21 @@ class StreamingDecoder:
                 prev = torch.zeros_like(prev)
             is_start = torch.zeros(1, 1, dtype=torch.bool, device=device)
         x = m.embed_motion(prev, frames, is_start) + eta.reshape(1, 1, -1)
+        slopes = m.attention_slopes()
+        here = torch.tensor([p])
         if self.kind == "streaming":
-            cross = band_mask(torch.tensor([p]), self.memory_idx, self.window - 1, self.lookahead)
+            cross = band_mask(here, self.memory_idx, self.window - 1, self.lookahead, slopes)
             keep_self = self.window - 1
         else:
-            cross = torch.ones(1, len(self.memory_idx), dtype=torch.bool)
+            cross = band_mask(here, self.memory_idx, None, None, slopes)
             keep_self = None
         cross = cross.to(device)
+        self_mask = None                               # every cached pose is visible ...
+        if slopes is not None:                         # ... with its distance penalty
+            n_past = 0 if self.self_caches[0] is None else self.self_caches[0][0].shape[2]
+            self_mask = band_mask(here, torch.arange(p - n_past, p + 1), None, 0, slopes).to(device)
         for i, layer in enumerate(m.dec_layers):
-            x, new_kv = layer(x, None, self.memory[i], cross, past_kv=self.self_caches[i])
+            x, new_kv = layer(x, self_mask, self.memory[i], cross, past_kv=self.self_caches[i])
             self.self_caches[i] = _keep_last(_cat(self.self_caches[i], new_kv), keep_self)
         self.n += 1
         if self.kind == "streaming":                   # pose p+1 sees memory j > p+1-W
@@ -302,7 +326,8 @@ def generate(model: BodyFormer, speech, modes, tprime, seed: int = 0, lookahead:
         with torch.no_grad():
             frames = Frames.make(torch.tensor(md, device=device), torch.tensor(tp, device=device),
                                  start_frame)
-            enc_mask, _, _ = sequence_masks(len(md), kind, window, lookahead, device=device)
+            enc_mask, _, _ = sequence_masks(len(md), kind, window, lookahead, device=device,
+                                            slopes=model.attention_slopes())
             memory = model.encode(torch.tensor(sp, device=device)[None], frames, enc_mask)[0]
             etas = eta_schedule(model, modes, seed, kind).to(device)
             dec = StreamingDecoder(model, window, lookahead, kind)

@@ -52,7 +52,7 @@ def test_named_configs_and_round_trip(tmp_path):
 
 
 def test_embedding_is_layernorm_of_scaled_input_plus_mpe_plus_gpe():
-    m = BodyFormer(small()).eval()
+    m = BodyFormer(small(use_gpe=True)).eval()
     speech, _, frames = batch()
     x = m.speech_in(speech)
     c = math.sqrt(32 / 3)
@@ -68,6 +68,10 @@ def test_embedding_is_layernorm_of_scaled_input_plus_mpe_plus_gpe():
     assert m.gpe.omega.requires_grad and m.gpe.omega.shape == (1, 16)
     assert m.mpe.omega.shape == (3, 16)
     assert m.gpe.omega[0, 0].item() == pytest.approx(1.0)
+    # the live config adds no GPE (positions from the attention's distance bias)
+    live = BodyFormer(small()).eval()
+    live.load_state_dict(m.state_dict())
+    assert torch.allclose(live.embed_speech(speech, frames), m.speech_norm(c * x + mpe), atol=1e-5)
     assert m.gpe.omega[0, 1].item() == pytest.approx(10000 ** (-2 / 32))
 
 
@@ -75,7 +79,7 @@ def test_forward_shapes_posterior_prior_and_gradients():
     cfg = small()
     m = BodyFormer(cfg)
     speech, pose, frames = batch()
-    enc, dec, cross = sequence_masks(12, "streaming", cfg.window_frames, 2)
+    enc, dec, cross = sequence_masks(12, "streaming", cfg.window_frames, 2, slopes=m.attention_slopes())
     prev = torch.zeros_like(pose)
     prev[:, 1:] = pose[:, :-1]
     is_start = torch.zeros(2, 12, dtype=torch.bool)
@@ -86,9 +90,10 @@ def test_forward_shapes_posterior_prior_and_gradients():
     loss = losses.joint_loss(out["pose"], pose) + losses.kl_diag(out["mu_q"], out["logvar_q"],
                                                                  *m.prior_params())
     loss.backward()
-    for name in ("posterior.seed", "prior_mu", "prior_logvar", "gpe.omega", "mpe.omega", "start",
+    for name in ("posterior.seed", "prior_mu", "prior_logvar", "mpe.omega", "start",
                  "speech_in.fc1.weight", "dec_layers.0.cross_attn.q.weight"):
         assert dict(m.named_parameters())[name].grad is not None, name
+    assert m.gpe.omega.grad is None          # the live config adds no GPE (kept for older checkpoints)
     g = torch.Generator().manual_seed(0)
     assert m.sample_prior(g, 3).shape == (3, 32)
 
@@ -97,7 +102,7 @@ def test_eta_changes_the_output_and_the_pretraining_paths_bypass_what_they_shoul
     cfg = small(dropout=0.0)
     m = BodyFormer(cfg).eval()
     speech, pose, frames = batch()
-    enc, dec, cross = sequence_masks(12, "streaming", 8, 0)
+    enc, dec, cross = sequence_masks(12, "streaming", 8, 0, slopes=m.attention_slopes())
     a = m(speech, frames, pose, enc, dec, cross, eta=torch.zeros(2, 32))["pose"]
     b = m(speech, frames, pose, enc, dec, cross, eta=torch.randn(2, 32))["pose"]
     assert (a - b).abs().max() > 1e-3
@@ -114,7 +119,7 @@ def test_eta_changes_the_output_and_the_pretraining_paths_bypass_what_they_shoul
 def test_ablations_remove_their_inputs(flag, dims):
     m = BodyFormer(small(**{flag: False})).eval()
     speech, _, frames = batch()
-    enc, _, _ = sequence_masks(12, "streaming", 8, 0)
+    enc, _, _ = sequence_masks(12, "streaming", 8, 0, slopes=m.attention_slopes())
     changed = speech.clone()
     changed[..., dims] += 3.0
     assert torch.equal(m.encode(speech, frames, enc), m.encode(changed, frames, enc))
@@ -137,7 +142,7 @@ def test_paper_config_builds_and_takes_a_training_step():
     assert count_parameters(m) > 30_000_000
     T = 6
     speech, pose, frames = batch(B=1, T=T, pose_dim=cfg.pose_dim)
-    enc, dec, cross = sequence_masks(T, "streaming", cfg.window_frames, 1)
+    enc, dec, cross = sequence_masks(T, "streaming", cfg.window_frames, 1, slopes=m.attention_slopes())
     opt = torch.optim.AdamW(m.parameters(), lr=1e-4, weight_decay=1e-2)
     out = m(speech, frames, pose, enc, dec, cross, target_pose=pose)
     loss = losses.total_loss(losses.joint_loss(out["pose"], pose),

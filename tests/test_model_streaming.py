@@ -15,6 +15,8 @@ POSE_DIM = 15
 
 
 def tiny_model(seed=0, **kw):
+    if kw.get("relative_bias") is False:
+        kw.setdefault("use_gpe", True)         # the older form: absolute positions from GPE
     cfg = get_config("live", d_model=32, n_heads=4, n_set_heads=4, n_enc_layers=2, n_dec_layers=2,
                      d_ff=64, pose_dim=POSE_DIM, window_frames=W, **kw)
     torch.manual_seed(seed)
@@ -45,6 +47,27 @@ def test_band_masks_match_the_decision():
     assert dec[i].nonzero().flatten().tolist() == list(range(21))
 
 
+def test_the_relative_bias_penalises_distance_inside_the_same_band():
+    """A float mask: 0 at the query's own frame, -slope_h * |i - j| inside the band, -inf outside;
+    nearer heads fall off faster; padded keys are hidden as in the boolean form."""
+    from bodyformer.model.bodyformer import relative_slopes
+    slopes = relative_slopes(4)
+    assert slopes.tolist() == [0.25, 0.0625, 0.015625, 0.00390625]
+    plain = sequence_masks(30, "streaming", window=5, lookahead=2)
+    biased = sequence_masks(30, "streaming", window=5, lookahead=2, slopes=slopes)
+    for b, p in zip(biased, plain):
+        assert b.shape == (1, 4, 30, 30) and b.dtype == torch.float32
+        assert torch.equal(torch.isfinite(b[0, 0]), p)
+    cross = biased[2][0]
+    assert cross[:, 20, 20].tolist() == [0.0] * 4
+    assert cross[0, 20, 22].item() == pytest.approx(-0.5) and cross[0, 20, 16].item() == pytest.approx(-1.0)
+    assert (cross[0, 20, 16:23] <= cross[3, 20, 16:23]).all()
+    valid = torch.tensor([[True] * 6 + [False] * 4])
+    enc, _, _ = sequence_masks(10, "offline", 4, 1, valid, slopes=slopes)
+    assert enc.shape == (1, 4, 10, 10) and torch.isinf(enc[0, :, 2, 6:]).all()
+    assert torch.isfinite(enc[0, :, 8, 8]).all()                 # a padded frame still sees itself
+
+
 def test_padded_keys_are_hidden_and_no_row_is_empty():
     valid = torch.tensor([[True] * 6 + [False] * 4])
     enc, dec, cross = sequence_masks(10, "offline", 4, 1, valid)
@@ -53,12 +76,13 @@ def test_padded_keys_are_hidden_and_no_row_is_empty():
 
 
 @pytest.mark.parametrize("chunk", [1, 3, 7])
-def test_chunked_streaming_encoder_equals_full_masked_pass(chunk):
-    m = tiny_model()
+@pytest.mark.parametrize("relative_bias", [True, False])
+def test_chunked_streaming_encoder_equals_full_masked_pass(chunk, relative_bias):
+    m = tiny_model(relative_bias=relative_bias)
     T = 3 * W + 5
     speech, modes, tprime = inputs(T)
     frames = Frames.make(torch.tensor(modes), torch.tensor(tprime), 1000)
-    enc_mask, _, _ = sequence_masks(T, "streaming", W, 0)
+    enc_mask, _, _ = sequence_masks(T, "streaming", W, 0, slopes=m.attention_slopes())
     with torch.no_grad():
         full = m.encode(torch.tensor(speech)[None], frames, enc_mask)[0]
         enc = StreamingEncoder(m, W)
@@ -71,9 +95,10 @@ def test_chunked_streaming_encoder_equals_full_masked_pass(chunk):
 
 
 @pytest.mark.parametrize("lookahead", [0, 2])
-def test_cached_decoding_equals_teacher_forced_full_forward(lookahead):
+@pytest.mark.parametrize("relative_bias", [True, False])
+def test_cached_decoding_equals_teacher_forced_full_forward(lookahead, relative_bias):
     """KV-cached autoregressive decoding == one masked forward pass fed the same previous poses."""
-    m = tiny_model()
+    m = tiny_model(relative_bias=relative_bias)
     T, L = 2 * W + 9, lookahead
     speech, modes, tprime = inputs(T)
     out = generate(m, speech, modes, tprime, seed=3, lookahead=L)
@@ -82,7 +107,7 @@ def test_cached_decoding_equals_teacher_forced_full_forward(lookahead):
     md = np.concatenate([modes, [modes[-1]] * L])
     tp = np.concatenate([tprime, [tprime[-1]] * L])
     frames = Frames.make(torch.tensor(md), torch.tensor(tp), 0)
-    enc, dec, cross = sequence_masks(T + L, "streaming", W, L)
+    enc, dec, cross = sequence_masks(T + L, "streaming", W, L, slopes=m.attention_slopes())
     prev = torch.zeros(1, T + L, POSE_DIM)
     n = min(T, T + L - 1)
     prev[0, 1:1 + n] = torch.tensor(out[:n])
@@ -136,7 +161,7 @@ def test_streaming_mask_ignores_the_future_beyond_lookahead_offline_does_not():
 
 
 def test_frame_100000_decodes_as_well_as_frame_100():
-    m = tiny_model()
+    m = tiny_model(use_gpe=True)
     speech, modes, tprime = inputs(60)
     early = generate(m, speech, modes, tprime, seed=0, lookahead=1, start_frame=100)
     late = generate(m, speech, modes, tprime, seed=0, lookahead=1, start_frame=100_000)
@@ -148,6 +173,27 @@ def test_frame_100000_decodes_as_well_as_frame_100():
     d_early = (gpe(torch.tensor([101])) - gpe(torch.tensor([100]))).norm()
     d_late = (gpe(torch.tensor([100_001])) - gpe(torch.tensor([100_000]))).norm()
     assert abs(d_early - d_late) < 1e-4
+
+
+def test_without_gpe_the_motion_does_not_depend_on_the_absolute_frame():
+    """use_gpe False (the live config): positions come from distances alone, so a stream that starts
+    at frame 1,000,000 moves exactly as one that starts at 0; with GPE it does not."""
+    m = tiny_model()
+    assert not m.cfg.use_gpe and m.cfg.relative_bias
+    speech, modes, tprime = inputs(40)
+    a = generate(m, speech, modes, tprime, seed=0, lookahead=1, start_frame=0)
+    b = generate(m, speech, modes, tprime, seed=0, lookahead=1, start_frame=1_000_000)
+    assert np.abs(a - b).max() <= 1e-5
+    g = tiny_model(use_gpe=True)
+    a = generate(g, speech, modes, tprime, seed=0, lookahead=1, start_frame=0)
+    b = generate(g, speech, modes, tprime, seed=0, lookahead=1, start_frame=1_000_000)
+    assert np.abs(a - b).max() > 1e-3
+
+
+def test_gpe_off_needs_the_relative_bias():
+    from bodyformer.model.errors import UserError
+    with pytest.raises(UserError, match="relative_bias"):
+        get_config("live", use_gpe=False, relative_bias=False)
 
 
 def test_same_seed_same_motion_other_seed_other_motion():
@@ -177,7 +223,7 @@ def test_a_speech_only_decoder_is_fed_no_poses_at_inference_as_in_training():
     speech, modes, tprime = inputs(T)
     out = generate(m, speech, modes, tprime, seed=3, lookahead=0)
     frames = Frames.make(torch.tensor(modes), torch.tensor(tprime), 0)
-    enc, dec, cross = sequence_masks(T, "streaming", W, 0)
+    enc, dec, cross = sequence_masks(T, "streaming", W, 0, slopes=m.attention_slopes())
     is_start = torch.zeros(1, T, dtype=torch.bool)
     is_start[0, 0] = True
     eta = eta_schedule(m, modes, seed=3)[None]
