@@ -45,6 +45,7 @@ def _frame_weights(valid, shape, device):
 
 def joint_loss(pred, target, valid=None, dim_weights=None):
     """Eq. 7: mean over (valid) frames of the squared error summed over the pose vector.
+    valid (B, T) bool, or float frame weights (a weighted mean: `train --lexicon-weight`).
     dim_weights (D,), optional: each dimension's squared error is multiplied by its weight
     (`raw_space_weights`: the error as in the un-normalised pose space)."""
     sq = (pred - target) ** 2

@@ -81,6 +81,7 @@ POSE_STD_FLOOR = 1e-3
 DROPOUT_START, DROPOUT_END = 1.0, 0.6
 # losses.WEIGHT_MAGNITUDE (lambda2 of eq. 10), named here too so that `--help` need not import torch
 PAPER_MAGNITUDE_WEIGHT = 0.3
+FAR_VIEW_FROM = 10   # batches drawn with a lookahead above this read the cache's far word view (lookahead 20)
 WEIGHT_DECAY = 1e-2
 BETAS = (0.9, 0.999)
 
@@ -185,6 +186,8 @@ class TrainingData:
                     "has_speech": bool(c["has_speech"]), "has_pose": bool(c["has_pose"])}
             infos.append(info)
             arrays[f"clip{i}_modes"] = np.asarray(c["modes"], np.int64)
+            if "lexicon" in c:
+                arrays[f"clip{i}_lexicon"] = np.asarray(c["lexicon"], np.float32)
             arrays[f"clip{i}_tprime"] = np.asarray(c["tprime"], np.int64)
             if c["has_speech"]:
                 arrays[f"clip{i}_speech"] = np.asarray(c["speech"], np.float32)
@@ -221,8 +224,14 @@ def _load_clip(arrays, files, i, info, npz_path, speech_view: str = "live") -> d
     for name, a in (("speech", speech), ("pose", pose)):
         if a is not None and not np.isfinite(a).all():
             raise UserError(f"{npz_path}: clip {i} ({info.get('name')!r}) {name} is not finite.")
+    lexicon = np.asarray(arrays[f"clip{i}_lexicon"], np.float32) if f"clip{i}_lexicon" in files \
+        else np.zeros(T, np.float32)                  # a cache from before the lexicon mask
+    far = None                                       # the live view at lookahead 20 (live runs only)
+    if has_speech and speech_view == "live" and f"clip{i}_speech_far" in files:
+        far = np.asarray(arrays[f"clip{i}_speech_far"], np.float32)
     return {"name": info.get("name", f"clip{i}"), "speech": speech, "modes": modes, "tprime": tprime,
-            "pose": pose, "has_speech": has_speech, "has_pose": has_pose}
+            "pose": pose, "has_speech": has_speech, "has_pose": has_pose, "lexicon": lexicon,
+            "speech_far": far}
 
 
 # -- crops ------------------------------------------------------------------------------------
@@ -241,7 +250,24 @@ def _augment_mel(speech: np.ndarray, mel_dim: int, rng: np.random.Generator, bab
     return out
 
 
-def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, augment: float = 0.0):
+def word_noise(words: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """``--word-noise``: add N(0, sigma^2) to the z-scored word features, one draw per word.
+
+    words: (T, D) z-scored word columns of a crop; a word is a run of frames with the same vector, so
+    the noise is constant over a word (a word seen in another context moves as a whole). The caller
+    keeps frames without a word as they were. Returns a new array."""
+    out = words.copy()
+    if sigma <= 0 or words.shape[0] == 0:
+        return out
+    change = np.ones(words.shape[0], bool)
+    change[1:] = np.any(words[1:] != words[:-1], axis=1)
+    word_id = np.cumsum(change) - 1
+    noise = rng.normal(0.0, sigma, (int(word_id[-1]) + 1, words.shape[1])).astype(np.float32)
+    return out + noise[word_id]
+
+
+def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, augment: float = 0.0,
+                  word_sigma: float = 0.0):
     import torch
 
     class Crops(torch.utils.data.Dataset):
@@ -274,6 +300,7 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
             speech = np.zeros((S, self.speech_dim), np.float32)
             pose = np.zeros((S, self.pose_dim), np.float32)
             prev = np.zeros((S, self.pose_dim), np.float32)
+            far = None
             if c["has_speech"]:
                 raw = c["speech"][s:e]
                 if augment > 0 and rng.random() < augment:
@@ -282,6 +309,13 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
                     babble = clips[donors[arng.integers(len(donors))]]["speech"][:, :27] if donors else None
                     raw = _augment_mel(raw, 27, arng, babble)
                 speech[:n] = (raw - data.speech_mean) / data.speech_std
+                if c.get("speech_far") is not None:     # same (augmented) audio, the far word view
+                    far = speech.copy()
+                    far[:n, 27:] = (c["speech_far"][s:e, 27:] - data.speech_mean[27:]) / data.speech_std[27:]
+                if word_sigma > 0:
+                    present = np.any(raw[:, 27:] != 0, axis=1)
+                    noisy = word_noise(speech[:n, 27:], word_sigma, np.random.default_rng([seed, self.epoch, idx, 11]))
+                    speech[:n, 27:][present] = noisy[present]
             if c["has_pose"]:
                 p = (c["pose"][max(0, s - 1):e] - data.pose_mean) / data.pose_std
                 pose[:n] = p[-n:]
@@ -289,15 +323,21 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
                     prev[:n] = p[:n]
                 else:
                     prev[1:n] = p[:n - 1]
+            if far is None:
+                far = speech
             modes = np.zeros(S, np.int64)
             tprime = np.zeros(S, np.int64)
             modes[:n], tprime[:n] = c["modes"][s:e], c["tprime"][s:e]
             valid = np.zeros(S, bool)
             valid[:n] = True
+            lexicon = np.zeros(S, np.float32)
+            if "lexicon" in c:
+                lexicon[:n] = c["lexicon"][s:e]
             is_start = np.zeros(S, bool)
             is_start[0] = s == 0
             return {"speech": speech, "pose": pose, "prev_pose": prev, "modes": modes,
-                    "tprime": tprime, "valid": valid, "is_start": is_start}
+                    "tprime": tprime, "valid": valid, "is_start": is_start, "lexicon": lexicon,
+                    "speech_far": far}
 
     return Crops()
 
@@ -305,7 +345,7 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
 # -- one training step as a module (so DDP sees every stage's forward) ------------------------
 
 def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
-                      weight_envelope: float = 0.0, joint_dim_weights=None):
+                      weight_envelope: float = 0.0, joint_dim_weights=None, weight_lexicon: float = 0.0):
     import torch
     from bodyformer.model import losses
     from bodyformer.model.bodyformer import Frames
@@ -327,7 +367,7 @@ def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
             valid = batch["valid"]
             kind = cfg.mask
             enc_mask, dec_mask, cross_mask = sequence_masks(S, kind, cfg.window_frames, lookahead,
-                                                            valid, device=dev)
+                                                            valid, device=dev, slopes=m.attention_slopes())
             if stage == "pretrain-speech":
                 corrupted, masked = losses.mask_frames(batch["speech"], gen)
                 recon = m.reconstruct_speech(corrupted, frames, enc_mask)
@@ -344,12 +384,14 @@ def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
                 lm = losses.magnitude_loss(pred, batch["pose"], valid, root_dim=cfg.root_dim)
                 loss = losses.WEIGHT_JOINT * lg + weight_magnitude * lm
                 return {"loss": loss, "lg": lg.detach(), "lm": lm.detach()}
-            speech = losses.spec_augment(batch["speech"], gen, mel_dim=cfg.mel_dim)
+            speech_in = batch["speech_far"] if lookahead > FAR_VIEW_FROM else batch["speech"]
+            speech = losses.spec_augment(speech_in, gen, mel_dim=cfg.mel_dim)
             prev, _ = losses.frame_dropout(batch["prev_pose"], gen,
                                            p_drop if cfg.feed_previous_pose else 1.0)
             out = m(speech, frames, prev, enc_mask, dec_mask, cross_mask,
                     target_pose=batch["pose"], is_start=batch["is_start"], valid=valid)
-            lg = losses.joint_loss(out["pose"], batch["pose"], valid, self.joint_w)
+            frame_w = valid.float() * (1.0 + weight_lexicon * batch["lexicon"]) if weight_lexicon else valid
+            lg = losses.joint_loss(out["pose"], batch["pose"], frame_w, self.joint_w)
             lm = losses.magnitude_loss(out["pose"], batch["pose"], valid, root_dim=cfg.root_dim)
             mu_p, logvar_p = m.prior_params()
             kl = losses.kl_diag(out["mu_q"], out["logvar_q"], mu_p, logvar_p)
@@ -395,6 +437,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speech-view", choices=("live", "offline"), default=None,
                         help="word features as the live word track shows them (default for the streaming "
                              "mask) or every word on its frames (default for --mask offline)")
+    parser.add_argument("--relative-bias", action="store_true",
+                        help="with --init: turn on the attention's distance bias (ModelConfig."
+                             "relative_bias; the live config has it from scratch) in the fine-tuned model")
+    parser.add_argument("--no-gpe", action="store_true",
+                        help="with --init (and the relative bias): stop adding GPE to the embeddings "
+                             "(ModelConfig.use_gpe; the live config has none from scratch)")
     parser.add_argument("--no-mpe", action="store_true", help="ablation: GPE only")
     parser.add_argument("--no-words", action="store_true", help="ablation: audio features only")
     parser.add_argument("--no-audio", action="store_true", help="ablation: word features only")
@@ -411,6 +459,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--augment", type=float, default=0.0, metavar="P",
                         help="augment the speech features of a share P of training crops on the fly "
                              "(rooms, noise, devices, gain in the mel domain: model/augment.py); default 0")
+    parser.add_argument("--word-noise", type=float, default=0.0, metavar="SIGMA",
+                        help="add Gaussian noise of this standard deviation to each word's z-scored "
+                             "features, one draw per word (train.word_noise), so the network learns "
+                             "what a word means rather than the exact vector of each training context; "
+                             "default 0")
     parser.add_argument("--motion-dropout", type=float, default=DROPOUT_END, metavar="P",
                         help="cross-modal stage: share of previous-pose inputs zeroed after the warm-up "
                              f"(default {DROPOUT_END}, as the paper; 1 makes the decoder rely on speech alone)")
@@ -426,6 +479,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--envelope-weight", type=float, default=0.0, metavar="W",
                         help="weight of the speed-envelope loss (how fast the pose moves over ~1 s, "
                              "losses.speed_envelope_loss; default 0, the paper's objective)")
+    parser.add_argument("--lexicon-weight", type=float, default=0.0, metavar="W",
+                        help="cross-modal joint loss: frames within 0.5 s of a lexicon word's onset "
+                             "(the cache's clip{i}_lexicon) weigh 1 + W instead of 1, so the few frames "
+                             "where a word calls for a gesture count in the fit; default 0, the paper's")
     parser.add_argument("--joint-space", choices=("normalised", "raw"), default="normalised",
                         help="cross-modal joint loss on z-scored poses (the default; every pose dimension "
                              "weighs the same) or in the raw pose space (dimensions weighted by their "
@@ -535,6 +592,15 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "init", None) and not resume and args.mask and args.mask != cfg.mask:
         cfg = cfg.replace(mask=args.mask)               # same weights, other attention masks
         model.cfg = cfg
+    if getattr(args, "init", None) and not resume and getattr(args, "relative_bias", False) \
+            and not cfg.relative_bias:
+        cfg = cfg.replace(relative_bias=True)           # same weights, distance-biased attention
+        model.cfg = cfg
+    if getattr(args, "init", None) and not resume and getattr(args, "no_gpe", False) and cfg.use_gpe:
+        if not cfg.relative_bias:
+            raise UserError("--no-gpe needs the relative bias: add --relative-bias.")
+        cfg = cfg.replace(use_gpe=False)                # same weights, no absolute-position sinusoid
+        model.cfg = cfg
     speech_only = float(getattr(args, "motion_dropout", DROPOUT_END)) >= 1.0
     if speech_only and cfg.feed_previous_pose:
         cfg = cfg.replace(feed_previous_pose=False)     # inference must not feed poses either
@@ -582,6 +648,8 @@ def _trained_info(args, progress, device, seconds, speech_view: str = "live") ->
             "config": str(args.config), "device": str(device), "seconds": float(seconds),
             "batch_size": int(args.batch_size), "seq_frames": int(args.seq_frames),
             "augment": float(getattr(args, "augment", 0.0)),
+            "word_noise": float(getattr(args, "word_noise", 0.0)),
+            "lexicon_weight": float(getattr(args, "lexicon_weight", 0.0)),
             "motion_dropout": float(getattr(args, "motion_dropout", DROPOUT_END)),
             "magnitude_weight": float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
             "envelope_weight": float(getattr(args, "envelope_weight", 0.0)),
@@ -602,7 +670,8 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
         what = {"pretrain-speech": "speech", "pretrain-motion": "motion",
                 "crossmodal": "both speech and motion"}[stage]
         raise UserError(f"{args.data} has no training clips with {what} for stage {stage}.")
-    dataset = _crop_dataset(data, clips, args.seq_frames, args.seed, float(getattr(args, "augment", 0.0)))
+    dataset = _crop_dataset(data, clips, args.seq_frames, args.seed, float(getattr(args, "augment", 0.0)),
+                            float(getattr(args, "word_noise", 0.0)))
     if dist_info.world > 1:
         sampler = torch.utils.data.distributed.DistributedSampler(dataset, seed=args.seed)
     else:
@@ -619,7 +688,8 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
     joint_w = (losses.raw_space_weights(data.pose_std)
                if getattr(args, "joint_space", "normalised") == "raw" else None)
     step_module = _make_step_module(model, float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
-                                    float(getattr(args, "envelope_weight", 0.0)), joint_w)
+                                    float(getattr(args, "envelope_weight", 0.0)), joint_w,
+                                    float(getattr(args, "lexicon_weight", 0.0)))
     step_module.to(device)
     runner = step_module
     if dist_info.world > 1:

@@ -55,11 +55,31 @@ def test_prepare_builds_training_arrays_and_caches(tiny, tmp_path):
         # the mel of a burst is louder than the pause before it
         assert speech[30, :27].mean() > speech[2, :27].mean()
         assert z["pca_components"].shape == (32, 384)
+        # the far view (lookahead 20) gives more words their own frames than the lookahead-1 view
+        far = z["clip0_speech_far"]
+        np.testing.assert_array_equal(far[:, :27], speech[:, :27])
+        own = lambda view: np.sum(np.all(np.isclose(view, offline), 1) & offline.any(1))
+        assert own(far[:, 27:]) > own(live) and own(far[:, 27:]) > 0.3 * offline.any(1).sum()
+        # lexicon frames: within 0.5 s of the onsets of hello, everyone, look, this, thank, goodbye
+        lexicon = z["clip0_lexicon"]
+        assert lexicon.shape == (T,) and set(np.unique(lexicon)) <= {0.0, 1.0}
+        assert 0 < lexicon.sum() < T
     data = TrainingData.load(cache)
     assert len(data.clips) == 3 and data.pose_dim == 105
+    assert data.clips[0]["speech_far"] is not None and data.clips[0]["lexicon"].sum() > 0
 
     again = prepare(tiny, cache, progress=False)
     assert again["recomputed"] == 0            # second run comes from the cache
+
+
+def test_lexicon_frames_mark_the_semantics_window_around_lexicon_onsets():
+    from bodyformer.model.data.prepare import lexicon_frames
+    from bodyformer.model.speech.transcripts import Word
+    words = [Word("So", 0.2, 0.4), Word("hello,", 2.0, 2.4), Word("there", 3.0, 3.3), Word("cat", 5.0, 5.2)]
+    mask = lexicon_frames(words, 140)
+    marked = np.flatnonzero(mask)
+    # "hello" (wave) at 2.0 s and "there" (guide) at 3.0 s: frames 30..50 and 50..70; not "So", "cat"
+    assert marked.tolist() == list(range(30, 71))
 
 
 def test_prepare_cli_summary_and_errors(tiny, tmp_path):

@@ -249,3 +249,63 @@ def test_fine_tuning_can_change_the_masks_and_turn_pose_feeding_back_on(cache, t
     fed_ck = load_checkpoint(fed / "model.pt")
     assert fed_ck.config.feed_previous_pose and fed_ck.trained["joint_space"] == "raw"
     assert all(np.isfinite(r["lg"]) for r in read_metrics(fed))
+
+
+def test_word_noise_moves_each_word_as_a_whole_and_is_seeded():
+    """--word-noise: one draw per word (a run of equal vectors), the same for the same seed; frames
+    without a word keep their value in the crops; sigma 0 changes nothing."""
+    rng = np.random.default_rng(0)
+    words = np.zeros((12, 4), np.float32)
+    words[2:5] = rng.normal(size=4)
+    words[5:9] = rng.normal(size=4)
+    a = train_mod.word_noise(words, 0.5, np.random.default_rng(3))
+    b = train_mod.word_noise(words, 0.5, np.random.default_rng(3))
+    np.testing.assert_array_equal(a, b)
+    delta = a - words
+    assert np.allclose(delta[2:5], delta[2]) and np.allclose(delta[5:9], delta[5])
+    assert not np.allclose(delta[2], delta[5])
+    assert 0.05 < np.abs(delta).mean() < 2.0
+    np.testing.assert_array_equal(train_mod.word_noise(words, 0.0, np.random.default_rng(3)), words)
+
+    data = synthetic_data(n_clips=2)
+    plain = train_mod._crop_dataset(data, data.clips, 48, seed=1)
+    noisy = train_mod._crop_dataset(data, data.clips, 48, seed=1, word_sigma=0.5)
+    again = train_mod._crop_dataset(data, data.clips, 48, seed=1, word_sigma=0.5)
+    p, n = plain[0]["speech"], noisy[0]["speech"]
+    np.testing.assert_array_equal(n, again[0]["speech"])
+    np.testing.assert_array_equal(p[:, :27], n[:, :27])          # audio untouched
+    raw = data.clips[0]["speech"]
+    start = next(k for k in range(raw.shape[0] - 47) if np.allclose(
+        (raw[k:k + 48] - data.speech_mean) / data.speech_std, p))
+    has_word = np.any(raw[start:start + 48, 27:] != 0, axis=1)
+    assert has_word.any() and (~has_word).any()
+    np.testing.assert_array_equal(p[~has_word, 27:], n[~has_word, 27:])
+    assert np.abs(p[has_word, 27:] - n[has_word, 27:]).mean() > 0.1
+
+
+def test_lexicon_weight_and_the_far_word_view_reach_the_loss(tiny_config, tmp_path):
+    """--lexicon-weight: lexicon frames weigh 1 + W in the joint loss (a weighted mean); the crops carry
+    the far word view (lookahead 20) beside the near one, and batches with a long lookahead read it."""
+    pred, target = torch.zeros(1, 4, 2), torch.tensor([[[1.0, 0.0], [2.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])
+    w = torch.tensor([[1.0, 3.0, 1.0, 0.0]])                     # frame 1 lexicon (W = 2), frame 3 padding
+    assert losses.joint_loss(pred, target, w).item() == pytest.approx((1 + 3 * 4) / 5)
+    assert losses.joint_loss(pred, target, w > 0).item() == pytest.approx(5 / 3)
+    data = synthetic_data(n_clips=2)
+    for c in data.clips:
+        c["lexicon"] = (np.arange(len(c["modes"])) % 30 < 10).astype(np.float32)
+        far = c["speech"].copy()
+        far[:, 27:] += 1.0
+        c["speech_far"] = far
+    cache = tmp_path / "cache"
+    data.save(cache)
+    loaded = TrainingData.load(cache)
+    assert loaded.clips[0]["lexicon"].sum() > 0 and loaded.clips[0]["speech_far"] is None   # not saved
+    crops = train_mod._crop_dataset(data, data.clips, 48, seed=1)
+    item = crops[0]
+    assert item["lexicon"].sum() > 0
+    np.testing.assert_array_equal(item["speech_far"][:, :27], item["speech"][:, :27])
+    assert np.abs(item["speech_far"][:, 27:] - item["speech"][:, 27:]).min() > 0
+    run = tmp_path / "run"
+    assert train_mod.run(make_args(cache, run, config=tiny_config, stage="crossmodal", steps=2, batch_size=4,
+                                   seq_frames=32, device="cpu", motion_dropout=1.0, lexicon_weight=4.0)) == 0
+    assert load_checkpoint(run / "model.pt").trained["lexicon_weight"] == 4.0

@@ -18,9 +18,13 @@ is given (`pca_state`, e.g. from a checkpoint); a cache made with another PCA is
 
 Cache layout: exactly the one train.py documents (TrainingData), plus, per clip i,
 clip{i}_speech_offline (T, 59) (every word on the frames it spans: the offline model's view),
-clip{i}_vad (T,), clip{i}_word_frames (N, 2) [first, stop) and clip{i}_word_end_s (N,).
+clip{i}_vad (T,), clip{i}_word_frames (N, 2) [first, stop), clip{i}_word_end_s (N,) and
+clip{i}_lexicon (T,) float32, 1 on the frames within LEXICON_WINDOW_S of a lexicon word's onset
+(model/corpus/lexicon.json; what `train --lexicon-weight` emphasises), else 0.
 clip{i}_speech is the live view: log-mel | the words as the live word track would show them
-(Decision 7) at lookahead 1 with recognition delays drawn per clip from a seeded generator.
+(Decision 7) at lookahead 1 with recognition delays drawn per clip from a seeded generator;
+clip{i}_speech_far the same at lookahead FAR_LOOKAHEAD (20 frames, 1 s), where a word often reaches
+its own later frames (train uses it for batches drawn with lookahead above 10).
 meta["skeleton"] is Skeleton.to_dict() plus "predicted_joints", "units_m" and "template"
 (rotations/translations for what a pose vector does not carry).
 """
@@ -43,6 +47,23 @@ CACHE_FORMAT = "bodyformer-cache"
 CACHE_VERSION = 1
 FEATURE_VERSION = 1  # bump when a per-clip feature changes meaning
 N_PREDICTED = 3
+FAR_LOOKAHEAD = 20  # frames: the second live word view, for training batches drawn with a long lookahead
+LEXICON_WINDOW_S = 0.5  # the semantics window (corpus/semantics.py WINDOW_S): where the gesture should show
+
+
+def lexicon_frames(words, n_frames: int, window_s: float = LEXICON_WINDOW_S) -> np.ndarray:
+    """(n_frames,) float32: 1 on frames whose time lies within window_s of a lexicon word's onset.
+
+    words: transcript Words (``.text``, ``.start_s``). Frame k is at k / 20 s."""
+    from bodyformer.model.corpus.lexicon import load_lexicon
+
+    lexicon = load_lexicon()
+    out = np.zeros(n_frames, np.float32)
+    t_s = np.arange(n_frames) / 20.0
+    for w in words:
+        if lexicon.lookup(w.text) is not None:
+            out[np.abs(t_s - w.start_s) <= window_s] = 1.0
+    return out
 
 
 def add_arguments(parser) -> None:
@@ -117,6 +138,12 @@ class _NoPCA:
     @staticmethod
     def transform(x):
         return np.asarray(x, np.float32)
+
+
+def _transcript_words(clip: ClipFiles) -> list:
+    from bodyformer.model.speech.transcripts import read_transcript
+
+    return read_transcript(clip.transcript) if clip.transcript is not None else []
 
 
 def compute_clip(clip: ClipFiles, tools: _Tools, units_m=None) -> dict:
@@ -250,12 +277,16 @@ def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_
     arrays_out: dict[str, np.ndarray] = {}
     meta_clips = []
     for i, (clip, a) in enumerate(per_clip):
-        live, offline = speech_views(a, pca, seed=zlib.crc32(clip.name.encode()))
+        live, offline, far = speech_views(a, pca, seed=zlib.crc32(clip.name.encode()),
+                                          far_lookahead=FAR_LOOKAHEAD)
+        lexicon = lexicon_frames(_transcript_words(clip), len(a["mel"]))
         arrays_out.update({
-            f"clip{i}_speech": live, f"clip{i}_speech_offline": offline, f"clip{i}_pose": a["pose"],
+            f"clip{i}_speech": live, f"clip{i}_speech_offline": offline, f"clip{i}_speech_far": far,
+            f"clip{i}_pose": a["pose"],
             f"clip{i}_vad": a["vad"], f"clip{i}_modes": a["modes"].astype(np.int64),
             f"clip{i}_tprime": a["tprime"].astype(np.int64),
             f"clip{i}_word_frames": a["word_frames"], f"clip{i}_word_end_s": a["word_end_s"],
+            f"clip{i}_lexicon": lexicon,
         })
         meta_clips.append({"name": clip.name, "split": clip.split, "frames": int(len(a["mel"])),
                            "words": int(len(a["word_emb"])), "has_speech": True, "has_pose": True})
@@ -284,6 +315,7 @@ def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_
         "mel_dim": 27, "speech_dim": 27 + 32, "pose_dim": int(first["pose"].shape[1]),
         "clips": meta_clips, "frames": frames, "hours": frames / 20 / 3600, "skeleton": skeleton,
         "word_view": {"live": "clip{i}_speech (lookahead 1, seeded recognition delays)",
+                      "far": f"clip{{i}}_speech_far (lookahead {FAR_LOOKAHEAD}, the same delays)",
                       "offline": "clip{i}_speech_offline (every word on the frames it spans)"},
     }
     _atomic_savez(out / "data.npz", **arrays_out)
@@ -291,8 +323,9 @@ def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_
     return {"clips": len(per_clip), "hours": meta["hours"], "frames": frames, "recomputed": recomputed}
 
 
-def speech_views(a: dict, pca, seed: int, lookahead: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """(live, offline) speech features (T, 59): log-mel | the word view.
+def speech_views(a: dict, pca, seed: int, lookahead: int = 1, far_lookahead: int | None = None):
+    """(live, offline) speech features (T, 59): log-mel | the word view; with far_lookahead, a
+    third: the live view at that lookahead (the same recognition delays), (live, offline, far).
 
     live: the words as the live word track shows them (Decision 7): recognised words only on
     frames not yet fed when they arrive (arrival = word end + a recognition delay drawn from a
@@ -321,7 +354,11 @@ def speech_views(a: dict, pca, seed: int, lookahead: int = 1) -> tuple[np.ndarra
         offline_words[f0:f1] = vec
     live = np.concatenate([a["mel"], live_words], axis=1).astype(np.float32)
     offline = np.concatenate([a["mel"], offline_words], axis=1).astype(np.float32)
-    return live, offline
+    if far_lookahead is None:
+        return live, offline
+    far_words = live_word_view(first, stop, arrivals, word_feat, pred_feat[1:], pred_feat[0],
+                               a["vad"], far_lookahead)
+    return live, offline, np.concatenate([a["mel"], far_words], axis=1).astype(np.float32)
 
 
 def _template(train: list[dict], joint_idx: list[int]) -> dict:
