@@ -60,12 +60,13 @@ class ModelConfig:
     # True: every attention layer of the encoder and decoder subtracts slope_h * |i - j| (frames)
     # from head h's scores (Press et al. 2022, "ALiBi"; bodyformer.relative_slopes), so attention
     # prefers nearby frames: the sinusoids alone left the trained attention uniform over the clip
-    # (docs/RESULTS.md, "Attention that could not find a word"). False in older checkpoints.
+    # (docs/RESULTS.md, "Attention that could not find a word"). `train --relative-bias`.
     relative_bias: bool = False
     # False: no GPE added to the embeddings; positions come from the relative bias (and MPE's t').
     # With start offsets drawn in [0, 2^20) every GPE frequency has a random phase per sequence, so
     # GPE added a full-rank vector of norm 8 (against the LayerNorm output's 11) that the network
     # saw as noise at every token (docs/RESULTS.md, "Attention that could not find a word").
+    # `train --no-gpe`.
     use_gpe: bool = True
     # ablations
     use_mpe: bool = True
@@ -132,7 +133,7 @@ CONFIGS: dict[str, dict] = {
     "paper": dict(d_model=512, n_heads=8, n_set_heads=8, n_enc_layers=6, n_dec_layers=6,
                   d_ff=2048, dropout=0.1),
     "live": dict(d_model=128, n_heads=4, n_set_heads=4, n_enc_layers=3, n_dec_layers=3,
-                 d_ff=256, dropout=0.1, relative_bias=True, use_gpe=False),
+                 d_ff=256, dropout=0.1),
 }
 
 

@@ -438,11 +438,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="word features as the live word track shows them (default for the streaming "
                              "mask) or every word on its frames (default for --mask offline)")
     parser.add_argument("--relative-bias", action="store_true",
-                        help="with --init: turn on the attention's distance bias (ModelConfig."
-                             "relative_bias; the live config has it from scratch) in the fine-tuned model")
+                        help="attention with a distance bias (ModelConfig.relative_bias; with --init it "
+                             "is switched on in the fine-tuned copy)")
     parser.add_argument("--no-gpe", action="store_true",
-                        help="with --init (and the relative bias): stop adding GPE to the embeddings "
-                             "(ModelConfig.use_gpe; the live config has none from scratch)")
+                        help="add no GPE to the embeddings, positions from the distance bias alone "
+                             "(ModelConfig.use_gpe; needs --relative-bias or a checkpoint that has it)")
     parser.add_argument("--no-mpe", action="store_true", help="ablation: GPE only")
     parser.add_argument("--no-words", action="store_true", help="ablation: audio features only")
     parser.add_argument("--no-audio", action="store_true", help="ablation: word features only")
@@ -535,6 +535,10 @@ def _build_config(args, data: TrainingData):
     overrides = {"pose_dim": data.pose_dim, "speech_dim": data.speech_dim}
     if args.mask:
         overrides["mask"] = args.mask
+    if getattr(args, "relative_bias", False):
+        overrides["relative_bias"] = True
+    if getattr(args, "no_gpe", False):
+        overrides["use_gpe"] = False
     if args.no_mpe:
         overrides["use_mpe"] = False
     if args.no_words:

@@ -52,7 +52,7 @@ def test_named_configs_and_round_trip(tmp_path):
 
 
 def test_embedding_is_layernorm_of_scaled_input_plus_mpe_plus_gpe():
-    m = BodyFormer(small(use_gpe=True)).eval()
+    m = BodyFormer(small()).eval()
     speech, _, frames = batch()
     x = m.speech_in(speech)
     c = math.sqrt(32 / 3)
@@ -68,8 +68,8 @@ def test_embedding_is_layernorm_of_scaled_input_plus_mpe_plus_gpe():
     assert m.gpe.omega.requires_grad and m.gpe.omega.shape == (1, 16)
     assert m.mpe.omega.shape == (3, 16)
     assert m.gpe.omega[0, 0].item() == pytest.approx(1.0)
-    # the live config adds no GPE (positions from the attention's distance bias)
-    live = BodyFormer(small()).eval()
+    # use_gpe False adds none (positions from the attention's distance bias)
+    live = BodyFormer(small(relative_bias=True, use_gpe=False)).eval()
     live.load_state_dict(m.state_dict())
     assert torch.allclose(live.embed_speech(speech, frames), m.speech_norm(c * x + mpe), atol=1e-5)
     assert m.gpe.omega[0, 1].item() == pytest.approx(10000 ** (-2 / 32))
@@ -90,10 +90,9 @@ def test_forward_shapes_posterior_prior_and_gradients():
     loss = losses.joint_loss(out["pose"], pose) + losses.kl_diag(out["mu_q"], out["logvar_q"],
                                                                  *m.prior_params())
     loss.backward()
-    for name in ("posterior.seed", "prior_mu", "prior_logvar", "mpe.omega", "start",
+    for name in ("posterior.seed", "prior_mu", "prior_logvar", "gpe.omega", "mpe.omega", "start",
                  "speech_in.fc1.weight", "dec_layers.0.cross_attn.q.weight"):
         assert dict(m.named_parameters())[name].grad is not None, name
-    assert m.gpe.omega.grad is None          # the live config adds no GPE (kept for older checkpoints)
     g = torch.Generator().manual_seed(0)
     assert m.sample_prior(g, 3).shape == (3, 32)
 

@@ -15,8 +15,8 @@ POSE_DIM = 15
 
 
 def tiny_model(seed=0, **kw):
-    if kw.get("relative_bias") is False:
-        kw.setdefault("use_gpe", True)         # the older form: absolute positions from GPE
+    if kw.get("relative_bias"):
+        kw.setdefault("use_gpe", False)        # the distance-biased form: no absolute positions
     cfg = get_config("live", d_model=32, n_heads=4, n_set_heads=4, n_enc_layers=2, n_dec_layers=2,
                      d_ff=64, pose_dim=POSE_DIM, window_frames=W, **kw)
     torch.manual_seed(seed)
@@ -120,8 +120,9 @@ def test_cached_decoding_equals_teacher_forced_full_forward(lookahead, relative_
 
 
 @pytest.mark.parametrize("chunk", [1, 4])
-def test_streaming_generator_equals_generate(chunk):
-    m = tiny_model()
+@pytest.mark.parametrize("relative_bias", [True, False])
+def test_streaming_generator_equals_generate(chunk, relative_bias):
+    m = tiny_model(relative_bias=relative_bias)
     T, L = 2 * W + 11, 2
     speech, modes, tprime = inputs(T)
     ref = generate(m, speech, modes, tprime, seed=5, lookahead=L, start_frame=777)
@@ -161,7 +162,7 @@ def test_streaming_mask_ignores_the_future_beyond_lookahead_offline_does_not():
 
 
 def test_frame_100000_decodes_as_well_as_frame_100():
-    m = tiny_model(use_gpe=True)
+    m = tiny_model()
     speech, modes, tprime = inputs(60)
     early = generate(m, speech, modes, tprime, seed=0, lookahead=1, start_frame=100)
     late = generate(m, speech, modes, tprime, seed=0, lookahead=1, start_frame=100_000)
@@ -176,15 +177,15 @@ def test_frame_100000_decodes_as_well_as_frame_100():
 
 
 def test_without_gpe_the_motion_does_not_depend_on_the_absolute_frame():
-    """use_gpe False (the live config): positions come from distances alone, so a stream that starts
-    at frame 1,000,000 moves exactly as one that starts at 0; with GPE it does not."""
-    m = tiny_model()
+    """use_gpe False: positions come from distances alone, so a stream that starts at frame
+    1,000,000 moves exactly as one that starts at 0; with GPE it does not."""
+    m = tiny_model(relative_bias=True)
     assert not m.cfg.use_gpe and m.cfg.relative_bias
     speech, modes, tprime = inputs(40)
     a = generate(m, speech, modes, tprime, seed=0, lookahead=1, start_frame=0)
     b = generate(m, speech, modes, tprime, seed=0, lookahead=1, start_frame=1_000_000)
     assert np.abs(a - b).max() <= 1e-5
-    g = tiny_model(use_gpe=True)
+    g = tiny_model()
     a = generate(g, speech, modes, tprime, seed=0, lookahead=1, start_frame=0)
     b = generate(g, speech, modes, tprime, seed=0, lookahead=1, start_frame=1_000_000)
     assert np.abs(a - b).max() > 1e-3

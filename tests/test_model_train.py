@@ -307,5 +307,10 @@ def test_lexicon_weight_and_the_far_word_view_reach_the_loss(tiny_config, tmp_pa
     assert np.abs(item["speech_far"][:, 27:] - item["speech"][:, 27:]).min() > 0
     run = tmp_path / "run"
     assert train_mod.run(make_args(cache, run, config=tiny_config, stage="crossmodal", steps=2, batch_size=4,
-                                   seq_frames=32, device="cpu", motion_dropout=1.0, lexicon_weight=4.0)) == 0
-    assert load_checkpoint(run / "model.pt").trained["lexicon_weight"] == 4.0
+                                   seq_frames=32, device="cpu", motion_dropout=1.0, lexicon_weight=4.0,
+                                   relative_bias=True, no_gpe=True)) == 0
+    ck = load_checkpoint(run / "model.pt")
+    assert ck.trained["lexicon_weight"] == 4.0 and ck.config.relative_bias and not ck.config.use_gpe
+    with pytest.raises(UserError, match="relative"):
+        train_mod.run(make_args(cache, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
+                                batch_size=4, seq_frames=32, device="cpu", no_gpe=True))

@@ -13,6 +13,10 @@ STEPS_CROSS=${STEPS_CROSS:-3000}
 STEPS_ENVELOPE=${STEPS_ENVELOPE:-3000}
 STEPS_ENVELOPE2=${STEPS_ENVELOPE2:-2000}
 STEPS_ENVELOPE3=${STEPS_ENVELOPE3:-4000}
+STEPS_RELATIVE=${STEPS_RELATIVE:-1500}
+STEPS_LEXICON=${STEPS_LEXICON:-1500}
+STEPS_LEXICON2=${STEPS_LEXICON2:-1500}
+STEPS_LEXICON3=${STEPS_LEXICON3:-1800}
 TRAIN_ARGS=${TRAIN_ARGS:---batch-size 16 --seq-frames 120 --save-every 100 --augment 0.5}
 CORPUS=corpus/bandai-voices
 CACHE=cache/bandai-voices
@@ -34,5 +38,19 @@ $BF train --data $CACHE --out runs/live-envelope2 --init runs/live-envelope/mode
 # on the re-prepared cache; earlier stages of the bundled file had the per-segment rule)
 $BF train --data $CACHE --out runs/live-envelope3 --init runs/live-envelope2/model.pt --stage crossmodal \
   --steps "$STEPS_ENVELOPE3" $TRAIN_ARGS --lr 1e-4 --warmup 50 --motion-dropout 1 --envelope-weight 200
-cp runs/live-envelope3/model.pt model/assets/bodyformer-live.pt
+# distance-biased attention (ModelConfig.relative_bias): the sinusoids alone had left attention uniform
+$BF train --data $CACHE --out runs/live-relative --init runs/live-envelope3/model.pt --relative-bias \
+  --stage crossmodal --steps "$STEPS_RELATIVE" $TRAIN_ARGS --lr 2e-4 --warmup 50 --motion-dropout 1 --envelope-weight 200
+# no GPE (positions from distances only), lexicon frames weighted 5x ...
+$BF train --data $CACHE --out runs/live-lexicon --init runs/live-relative/model.pt --no-gpe \
+  --stage crossmodal --steps "$STEPS_LEXICON" $TRAIN_ARGS --lr 2e-4 --warmup 50 --motion-dropout 1 --envelope-weight 200 \
+  --lexicon-weight 4
+# ... and the envelope term at a tenth, so the fit can shape gestures and not only their speed
+$BF train --data $CACHE --out runs/live-lexicon2 --init runs/live-lexicon/model.pt \
+  --stage crossmodal --steps "$STEPS_LEXICON2" $TRAIN_ARGS --lr 3e-4 --warmup 50 --motion-dropout 1 --envelope-weight 20 \
+  --lexicon-weight 4
+$BF train --data $CACHE --out runs/live-lexicon3 --init runs/live-lexicon2/model.pt \
+  --stage crossmodal --steps "$STEPS_LEXICON3" $TRAIN_ARGS --lr 2e-4 --warmup 30 --motion-dropout 1 --envelope-weight 20 \
+  --lexicon-weight 4
+cp runs/live-lexicon3/model.pt model/assets/bodyformer-live.pt
 echo "bundled checkpoint: model/assets/bodyformer-live.pt"
