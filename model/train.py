@@ -461,9 +461,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(rooms, noise, devices, gain in the mel domain: model/augment.py); default 0")
     parser.add_argument("--word-noise", type=float, default=0.0, metavar="SIGMA",
                         help="add Gaussian noise of this standard deviation to each word's z-scored "
-                             "features, one draw per word (train.word_noise), so the network learns "
-                             "what a word means rather than the exact vector of each training context; "
-                             "default 0")
+                             "features, one draw per word (train.word_noise), against fitting the exact "
+                             "vector of each training context (tried: it did not lift the semantics "
+                             "rate, docs/RESULTS.md); default 0")
     parser.add_argument("--motion-dropout", type=float, default=DROPOUT_END, metavar="P",
                         help="cross-modal stage: share of previous-pose inputs zeroed after the warm-up "
                              f"(default {DROPOUT_END}, as the paper; 1 makes the decoder rely on speech alone)")
@@ -593,17 +593,8 @@ def run(args: argparse.Namespace) -> int:
         cfg = _build_config(args, data)
         torch.manual_seed(args.seed)
         model = BodyFormer(cfg)
-    if getattr(args, "init", None) and not resume and args.mask and args.mask != cfg.mask:
-        cfg = cfg.replace(mask=args.mask)               # same weights, other attention masks
-        model.cfg = cfg
-    if getattr(args, "init", None) and not resume and getattr(args, "relative_bias", False) \
-            and not cfg.relative_bias:
-        cfg = cfg.replace(relative_bias=True)           # same weights, distance-biased attention
-        model.cfg = cfg
-    if getattr(args, "init", None) and not resume and getattr(args, "no_gpe", False) and cfg.use_gpe:
-        if not cfg.relative_bias:
-            raise UserError("--no-gpe needs the relative bias: add --relative-bias.")
-        cfg = cfg.replace(use_gpe=False)                # same weights, no absolute-position sinusoid
+    if getattr(args, "init", None) and not resume:
+        cfg = _fine_tune_config(args, cfg)
         model.cfg = cfg
     speech_only = float(getattr(args, "motion_dropout", DROPOUT_END)) >= 1.0
     if speech_only and cfg.feed_previous_pose:
@@ -631,6 +622,20 @@ def run(args: argparse.Namespace) -> int:
         dist.barrier()
         dist.destroy_process_group()
     return 0
+
+
+def _fine_tune_config(args, cfg):
+    """The config of an --init fine-tune: the same weights under the attention that --mask,
+    --relative-bias and --no-gpe ask for (each only switches what the checkpoint does not have)."""
+    if args.mask and args.mask != cfg.mask:
+        cfg = cfg.replace(mask=args.mask)               # other attention masks
+    if getattr(args, "relative_bias", False) and not cfg.relative_bias:
+        cfg = cfg.replace(relative_bias=True)           # distance-biased attention
+    if getattr(args, "no_gpe", False) and cfg.use_gpe:
+        if not cfg.relative_bias:
+            raise UserError("--no-gpe needs the relative bias: add --relative-bias.")
+        cfg = cfg.replace(use_gpe=False)                # no absolute-position sinusoid
+    return cfg
 
 
 def _run_mask(args, last: Path) -> str | None:

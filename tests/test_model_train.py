@@ -249,6 +249,17 @@ def test_fine_tuning_can_change_the_masks_and_turn_pose_feeding_back_on(cache, t
     fed_ck = load_checkpoint(fed / "model.pt")
     assert fed_ck.config.feed_previous_pose and fed_ck.trained["joint_space"] == "raw"
     assert all(np.isfinite(r["lg"]) for r in read_metrics(fed))
+    # the distance-biased attention without GPE, switched on for the same weights
+    local = tmp_path / "local"
+    assert train_mod.run(make_args(cache, local, stage="crossmodal", steps=1, batch_size=4, seq_frames=32,
+                                   device="cpu", init=str(speech_only / "model.pt"), motion_dropout=1.0,
+                                   relative_bias=True, no_gpe=True)) == 0
+    local_ck = load_checkpoint(local / "model.pt")
+    assert local_ck.config.relative_bias and not local_ck.config.use_gpe
+    assert local_ck.config.replace(relative_bias=False, use_gpe=True) == base.config
+    with pytest.raises(UserError, match="--relative-bias"):
+        train_mod.run(make_args(cache, tmp_path / "no-bias", stage="crossmodal", steps=1, batch_size=4,
+                                seq_frames=32, device="cpu", init=str(speech_only / "model.pt"), no_gpe=True))
 
 
 def test_word_noise_moves_each_word_as_a_whole_and_is_seeded():
