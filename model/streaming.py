@@ -142,6 +142,7 @@ class StreamingEncoder:
         self.model = model
         self.window = int(window_frames)
         self.caches = [None] * len(model.enc_layers)
+        self.slopes = model.attention_slopes()       # None without the relative bias
         self.n = 0                                   # frames encoded so far
 
     def step(self, speech: torch.Tensor, frames: Frames) -> torch.Tensor:
@@ -151,7 +152,7 @@ class StreamingEncoder:
         past = 0 if self.caches[0] is None else self.caches[0][0].shape[2]
         q_idx = torch.arange(self.n, self.n + C)
         k_idx = torch.arange(self.n - past, self.n + C)
-        mask = band_mask(q_idx, k_idx, self.window - 1, 0, m.attention_slopes()).to(speech.device)
+        mask = band_mask(q_idx, k_idx, self.window - 1, 0, self.slopes).to(speech.device)
         x = m.embed_speech(speech[None], frames)
         for i, layer in enumerate(m.enc_layers):
             x, new_kv = layer(x, mask, past_kv=self.caches[i])
@@ -176,6 +177,7 @@ class StreamingDecoder:
         self.self_caches = [None] * n
         self.memory = [None] * n
         self.memory_idx = torch.zeros(0, dtype=torch.long)
+        self.slopes = model.attention_slopes()       # None without the relative bias
         self.n_memory = 0                            # encoder states added so far
         self.n = 0                                   # poses decoded so far
 
@@ -201,7 +203,7 @@ class StreamingDecoder:
                 prev = torch.zeros_like(prev)
             is_start = torch.zeros(1, 1, dtype=torch.bool, device=device)
         x = m.embed_motion(prev, frames, is_start) + eta.reshape(1, 1, -1)
-        slopes = m.attention_slopes()
+        slopes = self.slopes
         here = torch.tensor([p])
         if self.kind == "streaming":
             cross = band_mask(here, self.memory_idx, self.window - 1, self.lookahead, slopes)
