@@ -54,12 +54,13 @@ LEXICON_WINDOW_S = 0.5  # the semantics window (corpus/semantics.py WINDOW_S): w
 def lexicon_frames(words, n_frames: int, window_s: float = LEXICON_WINDOW_S) -> np.ndarray:
     """(n_frames,) float32: 1 on frames whose time lies within window_s of a lexicon word's onset.
 
-    words: transcript Words (``.text``, ``.start_s``). Frame k is at k / 20 s."""
+    words: transcript Words (``.text``, ``.start_s``). Frame k is at k / FPS s."""
     from bodyformer.model.corpus.lexicon import load_lexicon
+    from bodyformer.model.speech.audio import FPS
 
     lexicon = load_lexicon()
     out = np.zeros(n_frames, np.float32)
-    t_s = np.arange(n_frames) / 20.0
+    t_s = np.arange(n_frames) / FPS
     for w in words:
         if lexicon.lookup(w.text) is not None:
             out[np.abs(t_s - w.start_s) <= window_s] = 1.0
@@ -277,8 +278,7 @@ def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_
     arrays_out: dict[str, np.ndarray] = {}
     meta_clips = []
     for i, (clip, a) in enumerate(per_clip):
-        live, offline, far = speech_views(a, pca, seed=zlib.crc32(clip.name.encode()),
-                                          far_lookahead=FAR_LOOKAHEAD)
+        live, offline, far = speech_views(a, pca, seed=zlib.crc32(clip.name.encode()))
         lexicon = lexicon_frames(_transcript_words(clip), len(a["mel"]))
         arrays_out.update({
             f"clip{i}_speech": live, f"clip{i}_speech_offline": offline, f"clip{i}_speech_far": far,
@@ -323,9 +323,9 @@ def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_
     return {"clips": len(per_clip), "hours": meta["hours"], "frames": frames, "recomputed": recomputed}
 
 
-def speech_views(a: dict, pca, seed: int, lookahead: int = 1, far_lookahead: int | None = None):
-    """(live, offline) speech features (T, 59): log-mel | the word view; with far_lookahead, a
-    third: the live view at that lookahead (the same recognition delays), (live, offline, far).
+def speech_views(a: dict, pca, seed: int, lookahead: int = 1, far_lookahead: int = FAR_LOOKAHEAD):
+    """(live, offline, far) speech features (T, 59): log-mel | the word view; far is the live view
+    at far_lookahead with the same recognition delays.
 
     live: the words as the live word track shows them (Decision 7): recognised words only on
     frames not yet fed when they arrive (arrival = word end + a recognition delay drawn from a
@@ -354,8 +354,6 @@ def speech_views(a: dict, pca, seed: int, lookahead: int = 1, far_lookahead: int
         offline_words[f0:f1] = vec
     live = np.concatenate([a["mel"], live_words], axis=1).astype(np.float32)
     offline = np.concatenate([a["mel"], offline_words], axis=1).astype(np.float32)
-    if far_lookahead is None:
-        return live, offline
     far_words = live_word_view(first, stop, arrivals, word_feat, pred_feat[1:], pred_feat[0],
                                a["vad"], far_lookahead)
     return live, offline, np.concatenate([a["mel"], far_words], axis=1).astype(np.float32)
