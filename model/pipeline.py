@@ -10,7 +10,8 @@ Per frame t (20 fps):
     vad_t      StreamingVad on mel_t;  (mode_t, t'_t) = ModeTracker(vad_t)
     words_t    LiveWordView: recognised words on frames not yet fed, predicted words standing in
     x_t        ([mel_t | words_t] - speech_mean) / speech_std
-    pose       StreamingGenerator: pose t leaves once x_{t+L} is in; speed-limited
+    pose       StreamingGenerator: pose t leaves once x_{t+L} is in; hips and legs held
+               (stance_hold.StanceHold: the corpus's lower body keeps a stance), speed-limited
                (pose_limit.PoseLimiter: no pops at speaking-mode changes), de-normalised here
 
 Words: `add_word(text, start_s, end_s, arrival_frame)` with arrival_frame the (fractional)
@@ -29,6 +30,7 @@ from bodyformer.model.pose_limit import PoseLimiter
 from bodyformer.model.speech.audio import FPS
 from bodyformer.model.speech.mel import StreamingMel
 from bodyformer.model.speech.modes import ModeTracker, StreamingVad
+from bodyformer.model.stance_hold import StanceHold, stance_dims
 from bodyformer.model.speech.wordview import MAX_PREDICTED, RECOGNITION_DELAY_RANGE_S, LiveWordView
 from bodyformer.model.streaming import StreamingGenerator
 
@@ -86,7 +88,8 @@ class WordFeaturizer:
 class FramePipeline:
     def __init__(self, ckpt: Checkpoint, lookahead_frames: int = 1, seed: int = 0, start_frame: int = 0,
                  use_words: bool = True, featurizer: WordFeaturizer | None = None,
-                 defer_words: bool = False, external_words: bool = False, keep_vad_log: bool = True):
+                 defer_words: bool = False, external_words: bool = False, keep_vad_log: bool = True,
+                 hold_stance: bool = True):
         lo, hi = ckpt.lookahead_range
         if not lo <= lookahead_frames <= hi:
             from bodyformer.model.errors import UserError
@@ -102,6 +105,8 @@ class FramePipeline:
         self.vad = StreamingVad()
         self.modes = ModeTracker()
         self.generator = StreamingGenerator(ckpt.model, self.lookahead, seed=seed, start_frame=start_frame)
+        # hips' rotation and legs follow slowly (model/stance_hold.py), then the speed limit
+        self.stance = StanceHold(checkpoint_stance_dims(ckpt)) if hold_stance else None
         self.limiter = PoseLimiter(root_dim=ckpt.config.root_dim)
         self.use_words = bool(use_words and ckpt.pca is not None)
         self.featurizer = None
@@ -176,9 +181,25 @@ class FramePipeline:
         out = []
         for frame, pose in poses:
             mode = self.frame_modes.popleft() if self.frame_modes else 0
+            if self.stance is not None:
+                pose = self.stance.push(pose)
             pose = self.limiter.push(pose)
             out.append(PoseFrame(int(frame), pose * self.pose_std + self.pose_mean, int(mode)))
         return out
+
+
+def checkpoint_stance_dims(ckpt: Checkpoint) -> np.ndarray:
+    """The pose-vector values of the checkpoint skeleton's stance joints (hips, legs); none when the
+    skeleton has no humanoid mapping."""
+    from bodyformer.model.errors import UserError
+    from bodyformer.model.motion.humanoid import HumanoidRetarget
+    from bodyformer.model.motion.skeleton import Skeleton
+
+    try:
+        bone_of = HumanoidRetarget(Skeleton.from_dict(ckpt.skeleton)).bone_of
+    except UserError:
+        return np.zeros(0, np.int64)
+    return stance_dims(bone_of, list(ckpt.skeleton["predicted_joints"]), ckpt.config.root_dim)
 
 
 def transcript_arrival_frame(end_s: float) -> float:
