@@ -29,6 +29,7 @@ Conventions
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 KL_LOW, KL_HIGH, KL_PERIOD_EPOCHS = 0.2, 3.0, 10.0
@@ -61,6 +62,26 @@ def raw_space_weights(pose_std) -> torch.Tensor:
     the arms and the head, which carry the gestures, dominate."""
     var = torch.as_tensor(pose_std, dtype=torch.float32) ** 2
     return var / var.mean()
+
+
+WITHIN_FLOOR = 0.05
+
+
+def within_clip_weights(clip_poses, pose_mean, pose_std, floor: float = WITHIN_FLOOR) -> torch.Tensor:
+    """(D,) weights from the share of each normalised pose dimension's variance that lies WITHIN
+    clips (the mean over clips of the per-clip variance; mean weight 1, floored at `floor` x the
+    mean). A value that is constant within each clip and differs only between clips (the corpus's
+    stance: hips' rotation, legs) is a per-clip draw that speech cannot tell, so it weighs little;
+    the arms and head, which move within a clip, weigh the most."""
+    mean = np.asarray(pose_mean, np.float64)
+    std = np.asarray(pose_std, np.float64)
+    per_clip = [(((np.asarray(p, np.float64) - mean) / std).var(0), len(p)) for p in clip_poses if len(p) > 1]
+    if not per_clip:
+        raise ValueError("no clip with two or more frames")
+    var = np.average(np.stack([v for v, _ in per_clip]), axis=0, weights=[n for _, n in per_clip])
+    w = var / var.mean()
+    w = np.maximum(w, floor)
+    return torch.as_tensor(w / w.mean(), dtype=torch.float32)
 
 
 def pose_blocks(pose, root_dim: int = 3, block: int = 6, include_root: bool = True):

@@ -483,10 +483,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="cross-modal joint loss: frames within 0.5 s of a lexicon word's onset "
                              "(the cache's clip{i}_lexicon) weigh 1 + W instead of 1, so the few frames "
                              "where a word calls for a gesture count in the fit; default 0, the paper's")
-    parser.add_argument("--joint-space", choices=("normalised", "raw"), default="normalised",
+    parser.add_argument("--joint-space", choices=("normalised", "raw", "within"), default="normalised",
                         help="cross-modal joint loss on z-scored poses (the default; every pose dimension "
-                             "weighs the same) or in the raw pose space (dimensions weighted by their "
-                             "variance, so the arms and head that gesture dominate; losses.raw_space_weights)")
+                             "weighs the same), in the raw pose space (dimensions weighted by their "
+                             "variance, so the arms and head that gesture dominate; losses.raw_space_weights) "
+                             "or weighted by the share of their variance within clips (a per-clip stance "
+                             "weighs little; losses.within_clip_weights)")
     parser.add_argument("--log-every", type=int, default=10)
     parser.add_argument("--save-every", type=int, default=200)
     parser.add_argument("--no-resume", action="store_true", help="start afresh even if RUN/last.pt exists")
@@ -694,8 +696,13 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
     warmup = int(args.warmup * total) if args.warmup < 1 else int(args.warmup)
     base_lr = args.lr if args.lr is not None else STAGE_LR[stage]
 
-    joint_w = (losses.raw_space_weights(data.pose_std)
-               if getattr(args, "joint_space", "normalised") == "raw" else None)
+    space = getattr(args, "joint_space", "normalised")
+    joint_w = None
+    if space == "raw":
+        joint_w = losses.raw_space_weights(data.pose_std)
+    elif space == "within":
+        joint_w = losses.within_clip_weights([c["pose"] for c in data.select(False, True)],
+                                             data.pose_mean, data.pose_std)
     step_module = _make_step_module(model, float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
                                     float(getattr(args, "envelope_weight", 0.0)), joint_w,
                                     float(getattr(args, "lexicon_weight", 0.0)))

@@ -1,6 +1,8 @@
 """Every loss on hand-computed cases (paper eq. 7-10), and the input corruptions of §3.4-3.5."""
 import math
 
+import numpy as np
+
 import pytest
 import torch
 
@@ -147,3 +149,21 @@ def test_raw_space_weights_make_the_joint_loss_the_raw_pose_error_at_the_same_sc
     # the barely moving dimension (a toe) hardly counts any more; unweighted it counts as much as the rest
     assert float(losses.joint_loss(pred[..., 2:3] * 0 + 3.0, target[..., 2:3], None, w[2:3])) < 1e-3 * 9.0
     assert float(losses.joint_loss(pred, target)) == pytest.approx(1 + 4 + 9 + 0.25)
+
+
+def test_within_clip_weights_make_a_per_clip_stance_weigh_little():
+    """Dimension 0 is a per-clip constant (a stance: different in every clip, still within each),
+    dimension 1 moves only within clips, dimension 2 half within, half between: the weights follow
+    the within-clip share of each (normalised) dimension's variance, mean 1, the stance at the floor."""
+    rng = np.random.default_rng(0)
+    clips = []
+    for k in range(6):
+        n = 200
+        clips.append(np.stack([np.full(n, rng.normal() * 3.0),
+                               rng.normal(size=n),
+                               rng.normal() + rng.normal(size=n)], axis=1))
+    allp = np.concatenate(clips)
+    w = losses.within_clip_weights(clips, allp.mean(0), allp.std(0)).numpy()
+    assert w.mean() == pytest.approx(1.0, abs=1e-6)
+    assert w[0] < 0.1 < w[2] < w[1]
+    assert w[0] > 0                      # floored, not dropped: the stance is still learnt a little
