@@ -40,6 +40,10 @@ Metrics (model/metrics.py; positions in metres at 20 fps):
                    put on other speech (unmatched) scores high
     fgd_pooled     the population form of Yoon et al. 2020: all windows of the split at once (real
                    motion of other clips, i.e. unmatched, is by construction close to 0 here)
+    fgd_upper      the per-clip form on the upper body only (spine, neck, head, arms) relative to the
+                   hips in the hips' frame, with its own extractor (DATASET/fgd-extractor-upper.pt):
+                   the corpus draws each clip's stance independently of its speech, and the stance is
+                   most of the full-body per-clip number (docs/RESULTS.md, "Where the motion is off")
     maje_cm        mean absolute joint error against ground truth, cm
     velocity       per mode NS/SS/LS (causal modes of the clip's audio): mean ± std of the summed joint
                    speed, m/s (paper Table 1, Decision 19), always shown beside ground truth's
@@ -402,16 +406,21 @@ def _mean(values, weights=None):
     return float(np.average([v for v, _ in pairs], weights=[w for _, w in pairs]))
 
 
-def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache: dict) -> dict:
-    """Every metric of one system over the clips (see the module docstring)."""
+def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache: dict,
+                 upper: tuple | None = None) -> dict:
+    """Every metric of one system over the clips (see the module docstring); `upper` is
+    (UpperBody, its extractor) for fgd_upper, or None."""
     from bodyformer.model import metrics as M
 
-    fgd, maje, maje_w, div, div_w = [], [], [], [], []
+    fgd, fgd_upper, maje, maje_w, div, div_w = [], [], [], [], [], []
     feats, speeds, modes = [], [], []
     beat_sum = beat_n = 0.0
     for clip in clips:
-        gt_pos, gt_feat, onsets = gt_cache[clip.name]
+        gt_pos, gt_feat, onsets, gt_upper = gt_cache[clip.name]
         positions = [decoder.clip(p).positions_m() for p in clip.motions[name]]
+        if upper is not None:
+            view, upper_extractor = upper
+            fgd_upper += [frechet(upper_extractor.features(view.positions(p)), gt_upper) for p in clip.motions[name]]
         for pos in positions:
             f = extractor.features(pos)
             feats.append(f)
@@ -432,6 +441,7 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
     return {
         "fgd": _mean(fgd),
         "fgd_pooled": frechet(np.concatenate(feats), all_gt),
+        "fgd_upper": _mean(fgd_upper) if upper is not None else None,
         "maje_cm": _mean(maje, maje_w),
         "velocity": _finite(M.per_mode_speed(np.concatenate(speeds), np.concatenate(modes))),
         "speed_ratio": M.speaking_speed_ratio(np.concatenate(speeds), np.concatenate(modes)),
@@ -463,9 +473,37 @@ def _finite(velocity: dict) -> dict:
 
 # --------------------------------------------------------------------------- the run
 
+class UpperBody:
+    """motion_features.upper_body_in_hips_frame for the checkpoint skeleton (its humanoid bone map):
+    `positions(poses)` gives (F, J_upper, 3). `available` is False when the skeleton maps no Hips or
+    fewer than 4 upper-body bones."""
+
+    def __init__(self, decoder):
+        from bodyformer.model.motion_features import UPPER_BODY_BONES
+
+        joint_of = decoder.retarget.joint_of
+        self.decoder = decoder
+        self.hips = joint_of.get("Hips")
+        self.upper = [joint_of[b] for b in UPPER_BODY_BONES if b in joint_of]
+        self.available = self.hips is not None and len(self.upper) >= 4
+
+    def positions(self, poses: np.ndarray) -> np.ndarray:
+        from bodyformer.model.motion_features import upper_body_in_hips_frame
+
+        clip = self.decoder.clip(poses)
+        return upper_body_in_hips_frame(clip.positions_m(), clip.local_rot, self.decoder.skeleton.parents,
+                                        self.hips, self.upper)
+
+
+def upper_extractor_path(full_path: Path) -> Path:
+    """Where the upper-body extractor lives: beside the full-body one, '-upper' added to its name."""
+    return full_path.with_name(f"{full_path.stem}-upper{full_path.suffix}")
+
+
 def _extractor_for(dataset: Path, path: Path | None, skeleton: dict, decoder, steps: int | None,
-                   progress: bool) -> tuple[object, dict]:
-    """Load the FGD extractor if it matches the train split, else train and save it."""
+                   progress: bool, upper: UpperBody | None = None) -> tuple[object, dict]:
+    """Load the FGD extractor if it matches the train split, else train and save it. With `upper`,
+    the upper-body extractor (its file beside the full-body one)."""
     from bodyformer.model.data.layouts import list_clips
     from bodyformer.model.motion_features import (DEFAULT_STEPS, load_extractor, train_extractor,
                                                    training_key)
@@ -479,15 +517,18 @@ def _extractor_for(dataset: Path, path: Path | None, skeleton: dict, decoder, st
         raise UserError(f"dataset {dataset} has no train split to train the FGD extractor on; "
                         "give a manifest.json with train clips or pass --extractor FILE") from None
     ids = [f"{c.name}:{c.bvh.stat().st_size}:{c.bvh.stat().st_mtime_ns}" for c in train]
-    key = training_key(skeleton, ids, steps)
+    key = training_key(skeleton, ids, steps, "full" if upper is None else "upper")
     path = Path(path) if path else dataset / EXTRACTOR_FILE
+    if upper is not None:
+        path = upper_extractor_path(path)
     if path.is_file():
         ext = load_extractor(path)
         if ext.key == key:
             return ext, {"path": str(path), "trained_now": False, **ext.info}
     from tqdm import tqdm
 
-    positions = [decoder.clip(ground_truth_poses(c.bvh, skeleton)).positions_m()
+    view = (lambda poses: decoder.clip(poses).positions_m()) if upper is None else upper.positions
+    positions = [view(ground_truth_poses(c.bvh, skeleton))
                  for c in tqdm(train, desc="fgd extractor: train motion", unit="clip", disable=not progress,
                                file=sys.stderr, leave=False)]
     ext = train_extractor(positions, key, steps=steps, progress=progress)
@@ -533,6 +574,12 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
     decoder = PoseDecoder(skeleton)
     extractor, extractor_info = _extractor_for(dataset, extractor_path, skeleton, decoder, extractor_steps,
                                                progress)
+    upper = UpperBody(decoder)
+    upper_extractor = None
+    if upper.available:
+        upper_extractor, upper_info = _extractor_for(dataset, extractor_path, skeleton, decoder,
+                                                     extractor_steps, progress, upper)
+        extractor_info = {**extractor_info, "upper_path": upper_info["path"]}
 
     clips = [load_eval_clip(f, skeleton, condition, condition_seed * 100003 + i)
              for i, f in enumerate(tqdm(files, desc="eval: load", unit="clip", disable=not progress,
@@ -560,7 +607,8 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
     gt_cache = {}
     for clip in clips:
         gt_pos = decoder.clip(clip.gt_pose).positions_m()
-        gt_cache[clip.name] = (gt_pos, extractor.features(gt_pos), M.audio_onsets(clip.mel))
+        gt_upper = upper_extractor.features(upper.positions(clip.gt_pose)) if upper_extractor else None
+        gt_cache[clip.name] = (gt_pos, extractor.features(gt_pos), M.audio_onsets(clip.mel), gt_upper)
 
     described = {"ground_truth": "ground-truth motion (BVH through the checkpoint's FK)",
                  "unmatched": "another clip's motion on this clip's speech (paper §4.1)",
@@ -573,7 +621,8 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
     sem_summary = {"available": semantics.available, "note": semantics.note, "chance": None,
                    "majority_rate": None}
     for name in described:
-        scores = score_system(name, clips, decoder, extractor, gt_cache)
+        scores = score_system(name, clips, decoder, extractor, gt_cache,
+                              (upper, upper_extractor) if upper_extractor else None)
         sem = semantics.rate(clips, name, decoder)
         scores["semantics_rate"] = None if sem is None else sem["rate"]
         scores["semantics_events"] = 0 if sem is None else sem["events"]
@@ -645,7 +694,7 @@ def format_table(result: dict) -> str:
              f"condition {result.get('condition', 'clean')}, clips spoken by {result.get('tts', 'all')}; "
              f"NS/SS/LS frame accuracy of the heard modes "
              f"{_fmt(None if result.get('mode_accuracy') is None else 100 * result['mode_accuracy'], '.1f')} %", ""]
-    head = (f"{'system':<34}{'FGD':>9}{'FGDpool':>9}{'MAJE cm':>9}{'div cm':>8}{'beat':>7}{'sem':>7}"
+    head = (f"{'system':<34}{'FGD':>9}{'FGDpool':>9}{'FGDup':>8}{'MAJE cm':>9}{'div cm':>8}{'beat':>7}{'sem':>7}"
             f"{'NS m/s':>13}{'SS m/s':>13}{'LS m/s':>13}{'sp/sil':>8}")
     lines += [head, "-" * len(head)]
     for name, r in systems.items():
@@ -653,13 +702,15 @@ def format_table(result: dict) -> str:
         for mode in ("NS", "SS", "LS"):
             v = r["velocity"][mode]
             vel.append("-" if v["mean"] is None else f"{v['mean']:.2f}±{v['std']:.2f}")
-        lines.append(f"{name:<34}{_fmt(r['fgd']):>9}{_fmt(r['fgd_pooled']):>9}{_fmt(r['maje_cm']):>9}"
+        lines.append(f"{name:<34}{_fmt(r['fgd']):>9}{_fmt(r['fgd_pooled']):>9}{_fmt(r.get('fgd_upper')):>8}"
+                     f"{_fmt(r['maje_cm']):>9}"
                      f"{_fmt(r['diversity_cm']):>8}{_fmt(r['beat_alignment'], '.3f'):>7}"
                      f"{_fmt(r['semantics_rate']):>7}{vel[0]:>13}{vel[1]:>13}{vel[2]:>13}"
                      f"{_fmt(r['speed_ratio']['ratio']):>8}")
     sem = result["semantics"]
     lines += ["", "FGD: per clip against that clip's ground truth (paired with its speech); FGDpool: whole split "
-              "(Yoon et al.). Velocity: summed joint speed per mode, mean±std (compare with ground_truth).",
+              "(Yoon et al.); FGDup: per clip, upper body in the hips' frame (no stance).",
+              "Velocity: summed joint speed per mode, mean±std (compare with ground_truth).",
               f"gesture semantics (sem): chance {_fmt(sem['chance'])}, always-commonest-class "
               f"{_fmt(sem['majority_rate'])}" if sem["chance"] is not None
               else f"gesture semantics (sem): not available ({sem['note'] or 'no lexicon words in the split'})"]

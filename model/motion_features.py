@@ -44,6 +44,28 @@ DEFAULT_STEPS = 1200
 BATCH = 128
 
 
+# The upper body, the part speech drives (Yoon et al. 2020 defined FGD on upper-body poses): these
+# humanoid bones, as positions relative to the Hips in the Hips' own frame, so a clip's stance (the
+# hips' rotation, the legs) does not enter the feature.
+UPPER_BODY_BONES = ("Spine", "Chest", "UpperChest", "Neck", "Head",
+                    "LeftShoulder", "LeftUpperArm", "LeftLowerArm", "LeftHand",
+                    "RightShoulder", "RightUpperArm", "RightLowerArm", "RightHand")
+
+
+def upper_body_in_hips_frame(pos_m: np.ndarray, local_rot: np.ndarray, parents, hips: int,
+                             upper: list[int]) -> np.ndarray:
+    """(F, len(upper), 3): the `upper` joints' world positions minus the hips', rotated into the hips'
+    frame (the hips' world rotation is the product of the local rotations from the root down)."""
+    chain = [hips]
+    while parents[chain[-1]] >= 0:
+        chain.append(parents[chain[-1]])
+    rot = np.broadcast_to(np.eye(3), (len(pos_m), 3, 3))
+    for j in reversed(chain):
+        rot = rot @ local_rot[:, j]
+    rel = pos_m[:, upper] - pos_m[:, hips:hips + 1]
+    return np.einsum("fij,fki->fkj", rot, rel)
+
+
 def motion_windows(pos_m: np.ndarray, window: int = WINDOW_FRAMES, stride: int = EVAL_STRIDE_FRAMES) -> np.ndarray:
     """(F, J, 3) positions -> (N, window, J*3) windows starting every `stride` frames."""
     pos = np.asarray(pos_m, np.float32)
@@ -140,10 +162,13 @@ def load_extractor(path: Path) -> MotionFeatureExtractor:
                                   state["std"].numpy().astype(np.float64), str(state["key"]), dict(state["info"]))
 
 
-def training_key(skeleton: dict, clip_ids: list[str], steps: int) -> str:
-    """A digest of what an extractor is trained on: skeleton, training clips (names, sizes, mtimes), steps."""
+def training_key(skeleton: dict, clip_ids: list[str], steps: int, view: str = "full") -> str:
+    """A digest of what an extractor is trained on: skeleton, training clips (names, sizes, mtimes),
+    steps, and the view of the body ("full": every joint in world space; "upper": upper_body_in_hips_frame)."""
     h = hashlib.sha256()
     h.update(f"{FORMAT} v{VERSION} w{WINDOW_FRAMES} z{LATENT_DIM} steps{steps}".encode())
+    if view != "full":
+        h.update(f"view {view}".encode())
     h.update(json.dumps({k: skeleton.get(k) for k in ("names", "parents", "offsets_m", "predicted_joints",
                                                        "units_m")}, sort_keys=True).encode())
     for cid in sorted(clip_ids):

@@ -14,7 +14,7 @@ from bodyformer.model.motion_features import (WINDOW_FRAMES, load_extractor, mot
 
 BIN = Path(sys.executable).parent / "bodyformer"
 STEPS = "150"
-SYSTEM_FIELDS = {"kind", "description", "lookahead_ms", "predict_words", "seeds", "fgd", "fgd_pooled", "maje_cm",
+SYSTEM_FIELDS = {"kind", "description", "lookahead_ms", "predict_words", "seeds", "fgd", "fgd_pooled", "fgd_upper", "maje_cm",
                  "velocity", "speed_ratio", "diversity_cm", "beat_alignment", "beats", "semantics_rate",
                  "semantics_events"}
 TOP_FIELDS = {"command", "data", "split", "clips", "audio_s", "frames", "seeds", "lookahead_ms", "checkpoint",
@@ -47,6 +47,8 @@ def test_ground_truth_scores_zero_and_baselines_do_not(result):
     s = result["systems"]
     assert s["ground_truth"]["fgd"] < 1e-3 and s["ground_truth"]["fgd_pooled"] < 1e-3
     assert s["ground_truth"]["maje_cm"] == 0.0
+    assert s["ground_truth"]["fgd_upper"] < 1e-3 and s["mean_pose"]["fgd_upper"] > 1e-3
+    assert Path(result["extractor"]["upper_path"]).name == "fgd-extractor-upper.pt"
     assert s["unmatched"]["fgd"] > 1e-3 and s["unmatched"]["maje_cm"] > 0
     assert s["mean_pose"]["fgd"] > s["unmatched"]["fgd"]            # no motion at all is furthest from real motion
     assert s["mean_pose"]["maje_cm"] > 0
@@ -163,10 +165,11 @@ def test_cli_json_and_table(result, eval_dataset, tiny_checkpoint, capsys):
                  "--max-clips", "1", "--jobs", "1", "--extractor-steps", STEPS, "--lookahead-ms", "100"]) == 0
     table = capsys.readouterr().out
     row = next(ln.split() for ln in table.splitlines() if ln.startswith("streaming_100ms "))
-    assert row[4] == "-" and float(row[3]) > 0                        # one seed: no diversity; MAJE > 0
+    assert row[5] == "-" and float(row[4]) > 0                        # one seed: no diversity; MAJE > 0
+    assert float(row[3]) > 0                                          # FGDup
     for name in ("ground_truth", "unmatched", "mean_pose", "streaming_100ms", "streaming_1000ms_no_prediction"):
         assert name in table
-    assert "FGD" in table and "MAJE cm" in table and "NS m/s" in table
+    assert "FGD" in table and "FGDup" in table and "MAJE cm" in table and "NS m/s" in table
 
 
 def test_errors_exit_2_with_one_line(eval_dataset, tiny_checkpoint, tmp_path, capsys):
@@ -206,3 +209,32 @@ def test_offline_checkpoint_is_a_system(eval_dataset, tiny_checkpoint, tmp_path)
     assert out["clips"] == ["clip01"]                                 # unmatched borrows clip00 from train
     assert out["systems"]["unmatched"]["maje_cm"] > 0
     assert "offline" in ev.format_table({"command": "x", **out})
+
+
+def test_the_upper_body_view_ignores_the_stance(tiny_checkpoint):
+    """upper_body_in_hips_frame: turning the hips (the stance) and moving a leg leaves the upper
+    body's feature unchanged; bending an arm changes it."""
+    from bodyformer.model.checkpoint import load_checkpoint
+    from bodyformer.model.motion.rotations import axis_angle_to_matrix
+    from bodyformer.model.motion_features import upper_body_in_hips_frame
+    from bodyformer.model.pipeline import PoseDecoder
+
+    ckpt = load_checkpoint(tiny_checkpoint)
+    dec = PoseDecoder(ckpt.skeleton)
+    upper = ev.UpperBody(dec)
+    assert upper.available
+    clip = dec.clip(np.tile(np.asarray(ckpt.stats["pose_mean"], np.float32), (5, 1)))
+    joint_of, parents = dec.retarget.joint_of, dec.skeleton.parents
+
+    def view(c):
+        return upper_body_in_hips_frame(c.positions_m(), c.local_rot, parents, upper.hips, upper.upper)
+
+    base = view(clip)
+    np.testing.assert_allclose(base, upper.positions(np.tile(np.asarray(ckpt.stats["pose_mean"], np.float32), (5, 1))))
+    for bone, axis, angle in (("Hips", [0.0, 1.0, 0.3], 0.7), ("LeftUpperLeg", [1.0, 0.0, 0.0], 0.4)):
+        j = joint_of[bone]
+        clip.local_rot[:, j] = axis_angle_to_matrix(np.array(axis) / np.linalg.norm(axis), angle) @ clip.local_rot[:, j]
+    np.testing.assert_allclose(view(clip), base, atol=1e-9)
+    j = joint_of["LeftLowerArm"]
+    clip.local_rot[:, j] = axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]), 1.0) @ clip.local_rot[:, j]
+    assert np.abs(view(clip) - base).max() > 0.01
