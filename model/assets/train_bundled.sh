@@ -17,6 +17,8 @@ STEPS_RELATIVE=${STEPS_RELATIVE:-1500}
 STEPS_LEXICON=${STEPS_LEXICON:-1500}
 STEPS_LEXICON2=${STEPS_LEXICON2:-1500}
 STEPS_LEXICON3=${STEPS_LEXICON3:-1800}
+STEPS_WITHIN=${STEPS_WITHIN:-1500}
+STEPS_WITHIN2=${STEPS_WITHIN2:-1500}
 TRAIN_ARGS=${TRAIN_ARGS:---batch-size 16 --seq-frames 120 --save-every 100 --augment 0.5}
 CORPUS=corpus/bandai-voices
 CACHE=cache/bandai-voices
@@ -52,5 +54,13 @@ $BF train --data $CACHE --out runs/live-lexicon2 --init runs/live-lexicon/model.
 $BF train --data $CACHE --out runs/live-lexicon3 --init runs/live-lexicon2/model.pt \
   --stage crossmodal --steps "$STEPS_LEXICON3" $TRAIN_ARGS --lr 2e-4 --warmup 30 --motion-dropout 1 --envelope-weight 20 \
   --lexicon-weight 4
-cp runs/live-lexicon3/model.pt model/assets/bodyformer-live.pt
+# the joint loss weighted by within-clip variance: the corpus's per-clip stance (hips, legs) weighs 0.05
+$BF train --data $CACHE --out runs/live-within --init runs/live-lexicon3/model.pt \
+  --stage crossmodal --steps "$STEPS_WITHIN" $TRAIN_ARGS --lr 2e-4 --warmup 30 --motion-dropout 1 --envelope-weight 20 \
+  --lexicon-weight 4 --joint-space within
+# ... then without the envelope term and with the lexicon windows at 11x: larger upper-body gestures
+$BF train --data $CACHE --out runs/live-within2 --init runs/live-within/model.pt \
+  --stage crossmodal --steps "$STEPS_WITHIN2" $TRAIN_ARGS --lr 2e-4 --warmup 30 --motion-dropout 1 --envelope-weight 0 \
+  --lexicon-weight 10 --joint-space within
+cp runs/live-within2/model.pt model/assets/bodyformer-live.pt
 echo "bundled checkpoint: model/assets/bodyformer-live.pt"
