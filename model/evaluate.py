@@ -417,10 +417,12 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
     beat_sum = beat_n = 0.0
     for clip in clips:
         gt_pos, gt_feat, onsets, gt_upper = gt_cache[clip.name]
-        positions = [decoder.clip(p).positions_m() for p in clip.motions[name]]
+        decoded = [decoder.clip(p) for p in clip.motions[name]]
+        positions = [d.positions_m() for d in decoded]
         if upper is not None:
             view, upper_extractor = upper
-            fgd_upper += [frechet(upper_extractor.features(view.positions(p)), gt_upper) for p in clip.motions[name]]
+            fgd_upper += [frechet(upper_extractor.features(view.of_clip(d, pos)), gt_upper)
+                          for d, pos in zip(decoded, positions)]
         for pos in positions:
             f = extractor.features(pos)
             feats.append(f)
@@ -488,10 +490,14 @@ class UpperBody:
         self.available = self.hips is not None and len(self.upper) >= 4
 
     def positions(self, poses: np.ndarray) -> np.ndarray:
+        return self.of_clip(self.decoder.clip(poses))
+
+    def of_clip(self, clip, pos_m: np.ndarray | None = None) -> np.ndarray:
+        """The same for an already decoded MotionClip (and its world positions, if computed)."""
         from bodyformer.model.motion_features import upper_body_in_hips_frame
 
-        clip = self.decoder.clip(poses)
-        return upper_body_in_hips_frame(clip.positions_m(), clip.local_rot, self.decoder.skeleton.parents,
+        pos_m = clip.positions_m() if pos_m is None else pos_m
+        return upper_body_in_hips_frame(pos_m, clip.local_rot, self.decoder.skeleton.parents,
                                         self.hips, self.upper)
 
 
@@ -606,8 +612,9 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
 
     gt_cache = {}
     for clip in clips:
-        gt_pos = decoder.clip(clip.gt_pose).positions_m()
-        gt_upper = upper_extractor.features(upper.positions(clip.gt_pose)) if upper_extractor else None
+        gt_clip = decoder.clip(clip.gt_pose)
+        gt_pos = gt_clip.positions_m()
+        gt_upper = upper_extractor.features(upper.of_clip(gt_clip, gt_pos)) if upper_extractor else None
         gt_cache[clip.name] = (gt_pos, extractor.features(gt_pos), M.audio_onsets(clip.mel), gt_upper)
 
     described = {"ground_truth": "ground-truth motion (BVH through the checkpoint's FK)",
