@@ -19,6 +19,7 @@ STEPS_LEXICON2=${STEPS_LEXICON2:-1500}
 STEPS_LEXICON3=${STEPS_LEXICON3:-1800}
 STEPS_WITHIN=${STEPS_WITHIN:-1500}
 STEPS_WITHIN2=${STEPS_WITHIN2:-1500}
+STEPS_WITHIN3=${STEPS_WITHIN3:-1500}
 TRAIN_ARGS=${TRAIN_ARGS:---batch-size 16 --seq-frames 120 --save-every 100 --augment 0.5}
 CORPUS=corpus/bandai-voices
 CACHE=cache/bandai-voices
@@ -62,5 +63,8 @@ $BF train --data $CACHE --out runs/live-within --init runs/live-lexicon3/model.p
 $BF train --data $CACHE --out runs/live-within2 --init runs/live-within/model.pt \
   --stage crossmodal --steps "$STEPS_WITHIN2" $TRAIN_ARGS --lr 2e-4 --warmup 30 --motion-dropout 1 --envelope-weight 0 \
   --lexicon-weight 10 --joint-space within
-cp runs/live-within2/model.pt model/assets/bodyformer-live.pt
+$BF train --data $CACHE --out runs/live-within3 --init runs/live-within2/model.pt \
+  --stage crossmodal --steps "$STEPS_WITHIN3" $TRAIN_ARGS --lr 2e-4 --warmup 30 --motion-dropout 1 --envelope-weight 0 \
+  --lexicon-weight 10 --joint-space within
+cp runs/live-within3/model.pt model/assets/bodyformer-live.pt
 echo "bundled checkpoint: model/assets/bodyformer-live.pt"
