@@ -261,9 +261,12 @@ def test_a_vrm_avatar_takes_the_streamed_rotations(page, controlled_stream, tmp_
     raised = axis_angle_quat((0.0, 0.0, 1.0), math.radians(30))
     controlled_stream.hold = {"leftUpperArm": raised}
     assert _quat_close(wait_bone("leftUpperArm", raised), raised)
-    # the streamed (not held) bones move too
+    # the streamed (not held) bones move too (the synthetic spine swings with a 2.9 s period, so two
+    # samples a fixed time apart can straddle a turning point and agree: watch for a change instead)
     spine = bone("spine")
-    time.sleep(0.5)
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and _quat_close(bone("spine"), spine, tol=1e-6):
+        time.sleep(0.1)
     assert not _quat_close(bone("spine"), spine, tol=1e-6)
 
     # VRM 0.x by the file picker: faces -Z, so the same rotation arrives mirrored through the turn
