@@ -38,11 +38,11 @@ def stance_dims(bone_of_joint: list, predicted_joints: list[int], root_dim: int 
 
 
 def hold_stance(poses: np.ndarray, dims: np.ndarray, follow: float = FOLLOW) -> np.ndarray:
-    """(T, D) poses with the `dims` values replaced by their causal moving average."""
-    out = np.array(poses, np.float32, copy=True)
-    for t in range(1, len(out)):
-        out[t, dims] = out[t - 1, dims] + np.float32(follow) * (out[t, dims] - out[t - 1, dims])
-    return out
+    """(T, D) poses with the `dims` values replaced by their causal moving average (StanceHold over
+    the whole sequence: one rule, one place)."""
+    hold = StanceHold(dims, follow)
+    return np.stack([hold.push(p) for p in np.asarray(poses, np.float32)]) if len(poses) else \
+        np.zeros((0,) + np.shape(poses)[1:], np.float32)
 
 
 class StanceHold:
