@@ -11,6 +11,8 @@ Five sub-networks:
   4. sequence-embedding set transformer (two MABs, a PMA with one seed) -> posterior q(eta);
   5. sampling layer: a learnable diagonal Gaussian prior p(eta); eta (d_model) is added to the
      decoder's embedded previous motions.
+Ours, optional (config.n_keyword_classes > 0): a keyword spotter (model/keyword_spotter.py) whose
+class probabilities, through a linear layer, are added to the projected speech before the embedding.
 
 Conventions
   - Tensors are batch-first: speech (B, T, 59), pose (B, T, D), frame info (B, T).
@@ -39,6 +41,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from bodyformer.model.config import ModelConfig
+from bodyformer.model.keyword_spotter import KeywordSpotter
 
 SINUSOID_BASE = 10000.0
 LOGVAR_RANGE = (-12.0, 8.0)
@@ -255,6 +258,11 @@ class BodyFormer(nn.Module):
         self.dec_norm = nn.LayerNorm(d)
         self.pose_out = nn.Linear(d, cfg.pose_dim)
         self.speech_out = nn.Linear(d, cfg.speech_dim)        # masked speech modelling head
+        # the lexicon gesture class being spoken, from the mel alone (model/keyword_spotter.py), and
+        # its probabilities' way into the speech embedding (zero at first: a fine-tune starts unchanged)
+        self.keyword_spotter = self.keyword_in = None
+        if cfg.n_keyword_classes:
+            self.add_keyword_spotter(cfg.n_keyword_classes)
         self.posterior = SetPosterior(cfg)
         self.prior_mu = nn.Parameter(torch.zeros(d))
         self.prior_logvar = nn.Parameter(torch.zeros(d))
@@ -275,8 +283,27 @@ class BodyFormer(nn.Module):
         origin = frames.t[:, :1] if self.training else None
         return norm(h) + self.gpe(frames.t, origin=origin)
 
-    def embed_speech(self, speech, frames: Frames):
-        return self._embed(self.speech_norm, self.speech_in(speech * self.feature_mask), frames)
+    def add_keyword_spotter(self, n_classes: int) -> None:
+        """Give this network a keyword spotter for n_classes lexicon classes (fresh weights; the way in
+        starts at zero, so the network computes what it did before until training moves it)."""
+        self.keyword_spotter = KeywordSpotter(self.cfg.mel_dim, n_classes)
+        self.keyword_in = nn.Linear(n_classes + 1, self.cfg.d_model)
+        nn.init.zeros_(self.keyword_in.weight)
+        nn.init.zeros_(self.keyword_in.bias)
+
+    def spot_keywords(self, speech):
+        """Normalised speech (B, T, 59) -> keyword logits (B, T, 1 + K) from its mel columns."""
+        mel = (speech * self.feature_mask)[..., : self.cfg.mel_dim]
+        return self.keyword_spotter(mel)
+
+    def embed_speech(self, speech, frames: Frames, keyword_logits=None):
+        """With a keyword spotter, its class probabilities are added to the projected speech;
+        `keyword_logits` (B, T, 1 + K) are used when given (a stream computes them with the past)."""
+        x = self.speech_in(speech * self.feature_mask)
+        if self.keyword_spotter is not None:
+            logits = self.spot_keywords(speech) if keyword_logits is None else keyword_logits
+            x = x + self.keyword_in(torch.softmax(logits, dim=-1))
+        return self._embed(self.speech_norm, x, frames)
 
     def embed_motion(self, pose, frames: Frames, is_start=None):
         x = self.motion_in(pose)
@@ -285,9 +312,9 @@ class BodyFormer(nn.Module):
         return self._embed(self.motion_norm, x, frames)
 
     # -- encoder / decoder -----------------------------------------------------------------
-    def encode(self, speech, frames: Frames, mask):
+    def encode(self, speech, frames: Frames, mask, keyword_logits=None):
         """Speech (B, T, 59) -> encoder states (B, T, d)."""
-        x = self.embed_speech(speech, frames)
+        x = self.embed_speech(speech, frames, keyword_logits)
         for layer in self.enc_layers:
             x, _ = layer(x, mask)
         return self.enc_norm(x)
@@ -330,7 +357,8 @@ class BodyFormer(nn.Module):
                 target_pose=None, is_start=None, valid=None, eta=None):
         """Cross-modal pass. With target_pose, eta is sampled from the posterior
         (reparameterised); else eta (B, d) or (B, T, d) is used, or drawn from the prior."""
-        memory = self.encode(speech, frames, enc_mask)
+        keyword_logits = self.spot_keywords(speech) if self.keyword_spotter is not None else None
+        memory = self.encode(speech, frames, enc_mask, keyword_logits)
         mu_q = logvar_q = None
         if eta is None and target_pose is not None:
             mu_q, logvar_q = self.posterior_params(target_pose, frames, valid)
@@ -338,7 +366,8 @@ class BodyFormer(nn.Module):
         elif eta is None:
             eta = self.sample_prior(n=speech.shape[0])
         pose = self.decode(prev_pose, frames, memory, self_mask, cross_mask, eta, is_start)
-        return {"pose": pose, "mu_q": mu_q, "logvar_q": logvar_q, "eta": eta}
+        return {"pose": pose, "mu_q": mu_q, "logvar_q": logvar_q, "eta": eta,
+                "keyword_logits": keyword_logits}
 
     def reconstruct_speech(self, speech, frames: Frames, mask):
         """Masked speech modelling: encoder alone + speech head -> (B, T, 59)."""

@@ -68,6 +68,12 @@ class ModelConfig:
     # saw as noise at every token (docs/RESULTS.md, "Attention that could not find a word").
     # `train --no-gpe`.
     use_gpe: bool = True
+    # > 0: a keyword spotter (model/keyword_spotter.py) names, per frame and from the mel alone,
+    # which of this many lexicon gesture classes is being spoken (0: none); its probabilities join the
+    # speech embedding. Recognised words reach the model 0.45-1.05 s after they end, after the
+    # gesture's window at the live 50 ms lookahead, so only a word's sound can carry its class in time
+    # (docs/RESULTS.md, "A keyword spotter"). Trained by `train --keyword-weight`.
+    n_keyword_classes: int = 0
     # ablations
     use_mpe: bool = True
     use_words: bool = True
@@ -98,6 +104,8 @@ class ModelConfig:
             problems.append("window_frames must be >= 1 and max_lookahead_frames >= 0")
         if min(self.n_enc_layers, self.n_dec_layers, self.d_ff, self.speech_dim) < 1:
             problems.append("layer counts, d_ff and speech_dim must be positive")
+        if self.n_keyword_classes < 0:
+            problems.append("n_keyword_classes must be >= 0")
         if not 0.0 <= self.dropout < 1.0:
             problems.append("dropout must lie in [0, 1)")
         if problems:

@@ -19,7 +19,11 @@ Conventions
     latent dimensions, averaged over the batch.
   - kl_weight: the cyclical annealing of lambda3 (Fu et al. 2019): rises linearly from 0.2 to 3
     over 10 epochs, then starts again at 0.2; `epoch` may be fractional (steps / steps_per_epoch).
-  - total = 1 * Lg + 0.3 * Lm + lambda3 * KL (eq. 10), + w_e * Le when the envelope weight w_e > 0.
+  - keyword_loss (ours): cross-entropy of the encoder's keyword head against the per-frame lexicon
+    class (0 = no lexicon word), averaged over valid frames, the "none" frames weighing
+    KEYWORD_NONE_WEIGHT (they are about 90 % of the frames).
+  - total = 1 * Lg + 0.3 * Lm + lambda3 * KL (eq. 10), + w_e * Le when the envelope weight w_e > 0,
+    + w_k * Lk when the keyword weight w_k > 0 (train.py adds it).
   - mask_frames (MSM / MMM): 20 % of each sequence's frames are modified (round(0.2 T)); of those,
     10 % (round) are replaced by standard-normal noise and the rest set to zero. No mask token.
   - spec_augment: per sequence, one run of consecutive frames of the audio dims and,
@@ -36,6 +40,7 @@ KL_LOW, KL_HIGH, KL_PERIOD_EPOCHS = 0.2, 3.0, 10.0
 WEIGHT_JOINT, WEIGHT_MAGNITUDE = 1.0, 0.3
 MASK_FRACTION, NOISE_FRACTION = 0.2, 0.1
 SPEC_MAX_FRACTION = 0.2
+KEYWORD_NONE_WEIGHT = 0.2
 
 
 def _frame_weights(valid, shape, device):
@@ -132,6 +137,14 @@ def speed_envelope_loss(pred, target, valid=None, root_dim: int = 3, block: int 
     e_pred, w = speed_envelope(pred, valid, root_dim, block, window_frames)
     e_true, _ = speed_envelope(target, valid, root_dim, block, window_frames)
     return (((e_pred - e_true) ** 2) * w).sum() / w.sum().clamp_min(1.0)
+
+
+def keyword_loss(logits, labels, valid=None, none_weight: float = KEYWORD_NONE_WEIGHT):
+    """Weighted cross-entropy of (B, T, 1 + K) logits against (B, T) class labels (0 = none)
+    over valid frames; a "none" frame weighs none_weight, a lexicon frame 1."""
+    ce = torch.nn.functional.cross_entropy(logits.transpose(1, 2), labels, reduction="none")
+    w = _frame_weights(valid, labels.shape, logits.device) * torch.where(labels > 0, 1.0, none_weight)
+    return (ce * w).sum() / w.sum().clamp_min(1e-6)
 
 
 def kl_diag(mu_q, logvar_q, mu_p, logvar_p):

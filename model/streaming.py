@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from bodyformer.model.bodyformer import BodyFormer, Frames
+from bodyformer.model.keyword_spotter import RECEPTIVE_FIELD
 
 
 # -- masks -----------------------------------------------------------------------------------
@@ -144,6 +145,12 @@ class StreamingEncoder:
         self.caches = [None] * len(model.enc_layers)
         self.slopes = model.attention_slopes()       # None without the relative bias
         self.n = 0                                   # frames encoded so far
+        # the keyword spotter's causal context: its last RECEPTIVE_FIELD - 1 speech frames (zeros
+        # before the stream's start, as a whole-sequence pass pads them)
+        self.spot_past = None
+        if model.keyword_spotter is not None:
+            self.spot_past = torch.zeros(RECEPTIVE_FIELD - 1, model.cfg.speech_dim,
+                                         device=next(model.parameters()).device)
 
     def step(self, speech: torch.Tensor, frames: Frames) -> torch.Tensor:
         """speech (C, 59), frames (1, C) -> encoder states (C, d)."""
@@ -153,7 +160,12 @@ class StreamingEncoder:
         q_idx = torch.arange(self.n, self.n + C)
         k_idx = torch.arange(self.n - past, self.n + C)
         mask = band_mask(q_idx, k_idx, self.window - 1, 0, self.slopes).to(speech.device)
-        x = m.embed_speech(speech[None], frames)
+        keyword_logits = None
+        if self.spot_past is not None:
+            context = torch.cat([self.spot_past, speech])
+            keyword_logits = m.spot_keywords(context[None])[:, -C:]
+            self.spot_past = context[-(RECEPTIVE_FIELD - 1):]
+        x = m.embed_speech(speech[None], frames, keyword_logits)
         for i, layer in enumerate(m.enc_layers):
             x, new_kv = layer(x, mask, past_kv=self.caches[i])
             self.caches[i] = _keep_last(_cat(self.caches[i], new_kv), self.window - 1)

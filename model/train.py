@@ -81,6 +81,7 @@ POSE_STD_FLOOR = 1e-3
 DROPOUT_START, DROPOUT_END = 1.0, 0.6
 # losses.WEIGHT_MAGNITUDE (lambda2 of eq. 10), named here too so that `--help` need not import torch
 PAPER_MAGNITUDE_WEIGHT = 0.3
+KEYWORD_LR_SCALE = 5.0  # the keyword spotter's learning rate over the run's (_param_groups)
 FAR_VIEW_FROM = 10   # batches drawn with a lookahead above this read the cache's far word view (lookahead 20)
 WEIGHT_DECAY = 1e-2
 BETAS = (0.9, 0.999)
@@ -99,6 +100,7 @@ class TrainingData:
     pca: dict | None = None             # {"mean", "components"}
     skeleton: dict = field(default_factory=dict)
     speech_view: str = "live"           # which word view `clips` hold ("live" or "offline")
+    keyword_classes: list = field(default_factory=list)   # the classes clip["keyword"] counts from 1
 
     def __post_init__(self):
         self.pose_std = np.maximum(np.asarray(self.pose_std, np.float32), POSE_STD_FLOOR).astype(np.float32)
@@ -160,7 +162,8 @@ class TrainingData:
             raise UserError(f"{npz_path} cannot be read ({exc}); rebuild the cache.") from None
         if speech_view == "offline" and not any(k.endswith("_speech_offline") for k in files):
             speech_view = "live"                  # a cache without the offline view: what was read
-        data = cls(clips=clips, pca=pca, skeleton=meta.get("skeleton") or {}, speech_view=speech_view, **stats)
+        data = cls(clips=clips, pca=pca, skeleton=meta.get("skeleton") or {}, speech_view=speech_view,
+                   keyword_classes=list(meta.get("keyword_classes") or []), **stats)
         for c in data.clips:
             if c["has_pose"] and c["pose"].shape[1] != data.pose_dim:
                 raise UserError(f"{npz_path}: clip {c['name']!r} has pose dim {c['pose'].shape[1]}, "
@@ -188,6 +191,8 @@ class TrainingData:
             arrays[f"clip{i}_modes"] = np.asarray(c["modes"], np.int64)
             if "lexicon" in c:
                 arrays[f"clip{i}_lexicon"] = np.asarray(c["lexicon"], np.float32)
+            if c.get("keyword") is not None:
+                arrays[f"clip{i}_keyword"] = np.asarray(c["keyword"], np.int64)
             arrays[f"clip{i}_tprime"] = np.asarray(c["tprime"], np.int64)
             if c["has_speech"]:
                 arrays[f"clip{i}_speech"] = np.asarray(c["speech"], np.float32)
@@ -195,7 +200,8 @@ class TrainingData:
                 arrays[f"clip{i}_pose"] = np.asarray(c["pose"], np.float32)
         meta = {"format": CACHE_FORMAT, "version": CACHE_VERSION, "fps": 20,
                 "speech_dim": self.speech_dim, "mel_dim": 27, "pose_dim": self.pose_dim,
-                "clips": infos, "skeleton": self.skeleton, **(extra_meta or {})}
+                "clips": infos, "skeleton": self.skeleton, "keyword_classes": list(self.keyword_classes),
+                **(extra_meta or {})}
         tmp = cache_dir / "data.tmp.npz"
         np.savez(tmp, **arrays)
         os.replace(tmp, cache_dir / "data.npz")
@@ -226,12 +232,14 @@ def _load_clip(arrays, files, i, info, npz_path, speech_view: str = "live") -> d
             raise UserError(f"{npz_path}: clip {i} ({info.get('name')!r}) {name} is not finite.")
     lexicon = np.asarray(arrays[f"clip{i}_lexicon"], np.float32) if f"clip{i}_lexicon" in files \
         else np.zeros(T, np.float32)                  # a cache from before the lexicon mask
+    keyword = np.asarray(arrays[f"clip{i}_keyword"], np.int64) if f"clip{i}_keyword" in files \
+        else None                                     # a cache from before the keyword labels
     far = None                                       # the live view at lookahead 20 (live runs only)
     if has_speech and speech_view == "live" and f"clip{i}_speech_far" in files:
         far = np.asarray(arrays[f"clip{i}_speech_far"], np.float32)
     return {"name": info.get("name", f"clip{i}"), "speech": speech, "modes": modes, "tprime": tprime,
             "pose": pose, "has_speech": has_speech, "has_pose": has_pose, "lexicon": lexicon,
-            "speech_far": far}
+            "keyword": keyword, "speech_far": far}
 
 
 # -- crops ------------------------------------------------------------------------------------
@@ -333,11 +341,14 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
             lexicon = np.zeros(S, np.float32)
             if "lexicon" in c:
                 lexicon[:n] = c["lexicon"][s:e]
+            keyword = np.zeros(S, np.int64)
+            if c.get("keyword") is not None:
+                keyword[:n] = c["keyword"][s:e]
             is_start = np.zeros(S, bool)
             is_start[0] = s == 0
             return {"speech": speech, "pose": pose, "prev_pose": prev, "modes": modes,
                     "tprime": tprime, "valid": valid, "is_start": is_start, "lexicon": lexicon,
-                    "speech_far": far}
+                    "keyword": keyword, "speech_far": far}
 
     return Crops()
 
@@ -345,7 +356,8 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
 # -- one training step as a module (so DDP sees every stage's forward) ------------------------
 
 def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
-                      weight_envelope: float = 0.0, joint_dim_weights=None, weight_lexicon: float = 0.0):
+                      weight_envelope: float = 0.0, joint_dim_weights=None, weight_lexicon: float = 0.0,
+                      weight_keyword: float = 0.0):
     import torch
     from bodyformer.model import losses
     from bodyformer.model.bodyformer import Frames
@@ -397,8 +409,15 @@ def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
             kl = losses.kl_diag(out["mu_q"], out["logvar_q"], mu_p, logvar_p)
             le = losses.speed_envelope_loss(out["pose"], batch["pose"], valid, root_dim=cfg.root_dim)
             loss = losses.total_loss(lg, lm, kl, kl_w, weight_magnitude, le, weight_envelope)
-            return {"loss": loss, "lg": lg.detach(), "lm": lm.detach(), "kl": kl.detach(),
-                    "le": le.detach()}
+            parts = {"lg": lg.detach(), "lm": lm.detach(), "kl": kl.detach(), "le": le.detach()}
+            if weight_keyword:
+                logits = out["keyword_logits"]
+                lk = losses.keyword_loss(logits, batch["keyword"], valid)
+                loss = loss + weight_keyword * lk
+                spoken = valid & (batch["keyword"] > 0)     # lexicon frames named right, "none" excluded
+                hit = (logits[..., 1:].argmax(-1) + 1 == batch["keyword"]) & spoken
+                parts.update(lk=lk.detach(), kw_acc=hit.sum() / spoken.sum().clamp_min(1))
+            return {"loss": loss, **parts}
 
     return StepModule()
 
@@ -419,9 +438,16 @@ def motion_dropout(step: int, warmup: int, end: float = DROPOUT_END) -> float:
 
 
 def _param_groups(model, weight_decay: float):
-    decay = [p for p in model.parameters() if p.dim() == 2]
-    rest = [p for p in model.parameters() if p.dim() != 2]
-    return [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
+    """AdamW groups: matrices decay, the rest not; the keyword spotter (a small network that starts
+    from scratch inside a fine-tune) learns at KEYWORD_LR_SCALE times the rate ("lr_scale")."""
+    spotter = {id(p) for p in model.keyword_spotter.parameters()} if model.keyword_spotter is not None else set()
+    main = [p for p in model.parameters() if id(p) not in spotter]
+    groups = [{"params": [p for p in main if p.dim() == 2], "weight_decay": weight_decay},
+              {"params": [p for p in main if p.dim() != 2], "weight_decay": 0.0}]
+    if spotter:
+        groups.append({"params": list(model.keyword_spotter.parameters()), "weight_decay": 0.0,
+                       "lr_scale": KEYWORD_LR_SCALE})
+    return groups
 
 
 # -- the command ------------------------------------------------------------------------------
@@ -483,6 +509,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="cross-modal joint loss: frames within 0.5 s of a lexicon word's onset "
                              "(the cache's clip{i}_lexicon) weigh 1 + W instead of 1, so the few frames "
                              "where a word calls for a gesture count in the fit; default 0, the paper's")
+    parser.add_argument("--keyword-weight", type=float, default=0.0, metavar="W",
+                        help="cross-modal stage: add W x the cross-entropy of a keyword spotter on the mel that names, "
+                             "per frame, the lexicon gesture class being spoken (the cache's clip{i}_keyword; "
+                             "losses.keyword_loss), so the model hears a gesture word from its sound "
+                             "before the recogniser's late word arrives; default 0 (no spotter)")
     parser.add_argument("--joint-space", choices=("normalised", "raw", "within"), default="normalised",
                         help="cross-modal joint loss on z-scored poses (the default; every pose dimension "
                              "weighs the same), in the raw pose space (dimensions weighted by their "
@@ -547,6 +578,8 @@ def _build_config(args, data: TrainingData):
         overrides["use_words"] = False
     if args.no_audio:
         overrides["use_audio"] = False
+    if float(getattr(args, "keyword_weight", 0.0)) > 0:
+        overrides["n_keyword_classes"] = len(data.keyword_classes)
     return get_config(args.config, **overrides)
 
 
@@ -557,7 +590,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.batch_size < 1 or args.seq_frames < 2:
         raise UserError("--batch-size must be >= 1 and --seq-frames >= 2.")
-    for flag in ("magnitude_weight", "envelope_weight", "kl_scale"):
+    for flag in ("magnitude_weight", "envelope_weight", "kl_scale", "keyword_weight"):
         if float(getattr(args, flag, 0.0)) < 0:
             raise UserError(f"--{flag.replace('_', '-')} must be >= 0 (a negative weight rewards the error).")
     dist_info = _setup_distributed()
@@ -598,6 +631,8 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "init", None) and not resume:
         cfg = _fine_tune_config(args, cfg)
         model.cfg = cfg
+    if float(getattr(args, "keyword_weight", 0.0)) > 0:
+        cfg = _with_keyword_spotter(model, cfg, data, args.data, args.seed)
     speech_only = float(getattr(args, "motion_dropout", DROPOUT_END)) >= 1.0
     if speech_only and cfg.feed_previous_pose:
         cfg = cfg.replace(feed_previous_pose=False)     # inference must not feed poses either
@@ -640,6 +675,27 @@ def _fine_tune_config(args, cfg):
     return cfg
 
 
+def _with_keyword_spotter(model, cfg, data: TrainingData, where, seed: int = 0):
+    """The config (and `model`, changed in place) with a keyword spotter for the cache's lexicon
+    classes: a fine-tune of a model without one gets a fresh spotter whose way in starts at zero."""
+    import torch
+    n = len(data.keyword_classes)
+    if not n or any(c.get("keyword") is None for c in data.clips):
+        raise UserError(f"{where} has no keyword labels (clip{{i}}_keyword); rebuild it with "
+                        f"`bodyformer prepare` to train with --keyword-weight.")
+    if cfg.n_keyword_classes == n:
+        return cfg
+    if cfg.n_keyword_classes:
+        raise UserError(f"the model's keyword spotter names {cfg.n_keyword_classes} classes but {where} "
+                        f"has {n}.")
+    cfg = cfg.replace(n_keyword_classes=n)
+    model.cfg = cfg
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        model.add_keyword_spotter(n)
+    return cfg
+
+
 def _run_mask(args, last: Path) -> str | None:
     """The masks this run trains with: --mask, else those of the checkpoint it resumes or starts
     from (so that fine-tuning an offline model reads the offline word view without being told)."""
@@ -661,6 +717,7 @@ def _trained_info(args, progress, device, seconds, speech_view: str = "live") ->
             "augment": float(getattr(args, "augment", 0.0)),
             "word_noise": float(getattr(args, "word_noise", 0.0)),
             "lexicon_weight": float(getattr(args, "lexicon_weight", 0.0)),
+            "keyword_weight": float(getattr(args, "keyword_weight", 0.0)),
             "motion_dropout": float(getattr(args, "motion_dropout", DROPOUT_END)),
             "magnitude_weight": float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
             "envelope_weight": float(getattr(args, "envelope_weight", 0.0)),
@@ -705,7 +762,8 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
                                              data.pose_mean, data.pose_std)
     step_module = _make_step_module(model, float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
                                     float(getattr(args, "envelope_weight", 0.0)), joint_w,
-                                    float(getattr(args, "lexicon_weight", 0.0)))
+                                    float(getattr(args, "lexicon_weight", 0.0)),
+                                    float(getattr(args, "keyword_weight", 0.0)) if stage == "crossmodal" else 0.0)
     step_module.to(device)
     runner = step_module
     if dist_info.world > 1:
@@ -720,7 +778,7 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
     bar = tqdm(total=total, initial=done, desc=stage, disable=not dist_info.main, file=sys.stderr,
                dynamic_ncols=True)
     acc: dict[str, float] = {}
-    n_acc = 0
+    n_acc: dict[str, int] = {}           # steps that reported each key (the keyword loss skips some)
     t0 = time.time()
     step = done
     epoch = step // steps_per_epoch
@@ -734,7 +792,7 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
             batch = {k: v.to(device) for k, v in batch.items()}
             lr = base_lr * lr_factor(step, total, warmup)
             for g in opt.param_groups:
-                g["lr"] = lr
+                g["lr"] = lr * g.get("lr_scale", 1.0)
             la = int(torch.randint(0, cfg.max_lookahead_frames + 1, (1,), generator=gen))
             offsets = torch.randint(0, cfg.max_start_offset, (batch["modes"].shape[0],), generator=gen)
             kl_w = losses.kl_weight(step / steps_per_epoch) * float(getattr(args, "kl_scale", 1.0))
@@ -752,17 +810,17 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
             bar.update(1)
             for k, v in result.items():
                 acc[k] = acc.get(k, 0.0) + float(v.detach())
-            n_acc += 1
+                n_acc[k] = n_acc.get(k, 0) + 1
             if dist_info.main and (step % args.log_every == 0 or step == total):
                 row = {"stage": stage, "step": step, "epoch": round(step / steps_per_epoch, 4),
-                       "lr": lr, **{k: v / n_acc for k, v in acc.items()},
+                       "lr": lr, **{k: v / n_acc[k] for k, v in acc.items()},
                        "lookahead": la, "elapsed_s": round(time.time() - t0, 3)}
                 if stage == "crossmodal":
                     row.update(lambda3=kl_w, motion_dropout=p_drop)
                 with open(out / "metrics.jsonl", "a") as f:
                     f.write(json.dumps(row) + "\n")
                 bar.set_postfix(loss=f"{row['loss']:.4g}")
-                acc, n_acc = {}, 0
+                acc, n_acc = {}, {}
             if dist_info.main and (step % args.save_every == 0 or step == total):
                 progress[stage] = step
                 save_checkpoint(out / "last.pt", model, cfg, data.stats(), data.pca, data.skeleton,

@@ -64,6 +64,11 @@ def test_prepare_builds_training_arrays_and_caches(tiny, tmp_path):
         lexicon = z["clip0_lexicon"]
         assert lexicon.shape == (T,) and set(np.unique(lexicon)) <= {0.0, 1.0}
         assert 0 < lexicon.sum() < T
+        # keyword labels: a lexicon class on the frames its words span, inside the lexicon window
+        keyword = z["clip0_keyword"]
+        assert keyword.shape == (T,) and 0 < np.count_nonzero(keyword) < np.count_nonzero(lexicon)
+        assert np.all(lexicon[keyword > 0] == 1.0)
+        assert keyword.max() <= len(meta["keyword_classes"])
     data = TrainingData.load(cache)
     assert len(data.clips) == 3 and data.pose_dim == 105
     assert data.clips[0]["speech_far"] is not None and data.clips[0]["lexicon"].sum() > 0
@@ -80,6 +85,17 @@ def test_lexicon_frames_mark_the_semantics_window_around_lexicon_onsets():
     marked = np.flatnonzero(mask)
     # "hello" (wave) at 2.0 s and "there" (guide) at 3.0 s: frames 30..50 and 50..70; not "So", "cat"
     assert marked.tolist() == list(range(30, 71))
+
+
+def test_keyword_frames_name_the_class_of_each_lexicon_word_on_its_own_frames():
+    from bodyformer.model.data.prepare import keyword_frames
+    from bodyformer.model.speech.transcripts import Word
+    words = [Word("So", 0.2, 0.4), Word("hello,", 2.0, 2.4), Word("there", 3.0, 3.3), Word("cat", 5.0, 5.2)]
+    labels, classes = keyword_frames(words, 140)
+    assert classes == sorted(classes) and {"wave", "guide"} <= set(classes)
+    spoken = {int(k): classes[v - 1] for k, v in enumerate(labels) if v}
+    assert sorted(spoken) == list(range(40, 48)) + list(range(60, 66))   # frames 2.0-2.4 s and 3.0-3.3 s
+    assert {spoken[40], spoken[47]} == {"wave"} and {spoken[60], spoken[65]} == {"guide"}
 
 
 def test_prepare_cli_summary_and_errors(tiny, tmp_path):

@@ -76,9 +76,12 @@ def test_padded_keys_are_hidden_and_no_row_is_empty():
 
 
 @pytest.mark.parametrize("chunk", [1, 3, 7])
-@pytest.mark.parametrize("relative_bias", [True, False])
-def test_chunked_streaming_encoder_equals_full_masked_pass(chunk, relative_bias):
-    m = tiny_model(relative_bias=relative_bias)
+@pytest.mark.parametrize("relative_bias,keywords", [(True, False), (False, False), (True, True)])
+def test_chunked_streaming_encoder_equals_full_masked_pass(chunk, relative_bias, keywords):
+    m = tiny_model(relative_bias=relative_bias, n_keyword_classes=6 if keywords else 0)
+    if keywords:                    # the spotter's way in starts at zero: open it so that it counts
+        with torch.no_grad():
+            m.keyword_in.weight.normal_()
     T = 3 * W + 5
     speech, modes, tprime = inputs(T)
     frames = Frames.make(torch.tensor(modes), torch.tensor(tprime), 1000)

@@ -325,3 +325,51 @@ def test_lexicon_weight_and_the_far_word_view_reach_the_loss(tiny_config, tmp_pa
     with pytest.raises(UserError, match="relative"):
         train_mod.run(make_args(cache, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
                                 batch_size=4, seq_frames=32, device="cpu", no_gpe=True))
+
+
+def test_keyword_loss_weighs_lexicon_frames_over_the_rest():
+    labels = torch.tensor([[0, 2, 2, 0]])
+    right = torch.full((1, 4, 3), -5.0)
+    right[0, [0, 3], 0] = right[0, [1, 2], 2] = 5.0
+    wrong_on_word, wrong_off_word = right.clone(), right.clone()
+    wrong_on_word[0, 1] = right[0, 0]                      # names "none" on a frame of the word
+    wrong_off_word[0, 0] = right[0, 1]                     # names the class where nothing is spoken
+    base = losses.keyword_loss(right, labels).item()
+    on, off = losses.keyword_loss(wrong_on_word, labels).item(), losses.keyword_loss(wrong_off_word, labels).item()
+    assert base < 1e-3 < off < on
+    assert on / off == pytest.approx(1 / losses.KEYWORD_NONE_WEIGHT, rel=1e-3)
+    valid = torch.tensor([[True, False, True, True]])      # the wrong frame is padding: no loss
+    assert losses.keyword_loss(wrong_on_word, labels, valid).item() < 1e-3
+
+
+def test_keyword_weight_trains_a_spotter_and_fine_tunes_add_one(tiny_config, tmp_path):
+    """--keyword-weight: a cache with clip{i}_keyword labels trains the keyword spotter (its loss falls);
+    fine-tuning a model without a spotter adds one; a cache without labels is a one-line error."""
+    data = synthetic_data(n_clips=3)
+    plain = tmp_path / "plain"
+    data.save(plain)
+    for c in data.clips:                                  # labels the mel tells: loud band 1, and band 0's level
+        mel = c["speech"][:, :27]
+        loud = mel[:, 1] > np.quantile(mel[:, 1], 0.7)
+        c["keyword"] = np.where(loud, 1 + (mel[:, 0] > np.median(mel[:, 0])), 0)
+    data.keyword_classes = ["bow", "wave"]
+    cache = tmp_path / "cache"
+    data.save(cache)
+    assert TrainingData.load(cache).keyword_classes == ["bow", "wave"]
+    base = tmp_path / "base"
+    assert train_mod.run(make_args(plain, base, config=tiny_config, stage="crossmodal", steps=2, batch_size=4,
+                                   seq_frames=32, device="cpu", motion_dropout=1.0)) == 0
+    assert load_checkpoint(base / "model.pt").model.keyword_spotter is None
+    run = tmp_path / "run"
+    assert train_mod.run(make_args(cache, run, init=base / "model.pt", stage="crossmodal", steps=60,
+                                   batch_size=4, seq_frames=32, device="cpu", motion_dropout=1.0, lr=3e-3,
+                                   warmup=5, keyword_weight=5.0, log_every=10)) == 0
+    ck = load_checkpoint(run / "model.pt")
+    assert ck.config.n_keyword_classes == 2 and ck.model.keyword_in.in_features == 3
+    assert ck.model.keyword_in.weight.abs().sum() > 0          # its way into the embedding was trained
+    assert ck.trained["keyword_weight"] == 5.0
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["lk"] < 0.5 * rows[0]["lk"] and rows[-1]["kw_acc"] > 0.8
+    with pytest.raises(UserError, match="keyword labels"):
+        train_mod.run(make_args(plain, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
+                                batch_size=4, seq_frames=32, device="cpu", keyword_weight=1.0))

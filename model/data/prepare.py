@@ -20,7 +20,10 @@ Cache layout: exactly the one train.py documents (TrainingData), plus, per clip 
 clip{i}_speech_offline (T, 59) (every word on the frames it spans: the offline model's view),
 clip{i}_vad (T,), clip{i}_word_frames (N, 2) [first, stop), clip{i}_word_end_s (N,) and
 clip{i}_lexicon (T,) float32, 1 on the frames within LEXICON_WINDOW_S of a lexicon word's onset
-(model/corpus/lexicon.json; what `train --lexicon-weight` emphasises), else 0.
+(model/corpus/lexicon.json; what `train --lexicon-weight` emphasises), else 0, and clip{i}_keyword
+(T,) int64: on the frames a lexicon word spans, 1 + the index of its gesture class in
+meta["keyword_classes"] (the lexicon's classes, sorted), else 0 (what `train --keyword-weight`'s
+encoder head learns to name from the audio).
 clip{i}_speech is the live view: log-mel | the words as the live word track would show them
 (Decision 7) at lookahead 1 with recognition delays drawn per clip from a seeded generator;
 clip{i}_speech_far the same at lookahead FAR_LOOKAHEAD (20 frames, 1 s), where a word often reaches
@@ -65,6 +68,23 @@ def lexicon_frames(words, n_frames: int, window_s: float = LEXICON_WINDOW_S) -> 
         if lexicon.lookup(w.text) is not None:
             out[np.abs(t_s - w.start_s) <= window_s] = 1.0
     return out
+
+
+def keyword_frames(words, n_frames: int) -> tuple[np.ndarray, list[str]]:
+    """((n_frames,) int64, classes): on the frames each lexicon word spans (word_frame_span),
+    1 + the index of its gesture class in `classes` (the lexicon's, sorted); 0 elsewhere."""
+    from bodyformer.model.corpus.lexicon import load_lexicon
+    from bodyformer.model.speech.words import word_frame_span
+
+    lexicon = load_lexicon()
+    classes = lexicon.classes
+    out = np.zeros(n_frames, np.int64)
+    for w in words:
+        cls = lexicon.lookup(w.text)
+        if cls is not None:
+            first, stop = word_frame_span(w.start_s, w.end_s, n_frames)
+            out[first:stop] = 1 + classes.index(cls)
+    return out, classes
 
 
 def add_arguments(parser) -> None:
@@ -277,16 +297,19 @@ def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_
 
     arrays_out: dict[str, np.ndarray] = {}
     meta_clips = []
+    keyword_classes: list[str] = []
     for i, (clip, a) in enumerate(per_clip):
         live, offline, far = speech_views(a, pca, seed=zlib.crc32(clip.name.encode()))
-        lexicon = lexicon_frames(_transcript_words(clip), len(a["mel"]))
+        words = _transcript_words(clip)
+        lexicon = lexicon_frames(words, len(a["mel"]))
+        keyword, keyword_classes = keyword_frames(words, len(a["mel"]))
         arrays_out.update({
             f"clip{i}_speech": live, f"clip{i}_speech_offline": offline, f"clip{i}_speech_far": far,
             f"clip{i}_pose": a["pose"],
             f"clip{i}_vad": a["vad"], f"clip{i}_modes": a["modes"].astype(np.int64),
             f"clip{i}_tprime": a["tprime"].astype(np.int64),
             f"clip{i}_word_frames": a["word_frames"], f"clip{i}_word_end_s": a["word_end_s"],
-            f"clip{i}_lexicon": lexicon,
+            f"clip{i}_lexicon": lexicon, f"clip{i}_keyword": keyword,
         })
         meta_clips.append({"name": clip.name, "split": clip.split, "frames": int(len(a["mel"])),
                            "words": int(len(a["word_emb"])), "has_speech": True, "has_pose": True})
@@ -314,6 +337,7 @@ def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_
         "format": CACHE_FORMAT, "version": CACHE_VERSION, "fps": 20, "dataset": str(dataset), "layout": layout,
         "mel_dim": 27, "speech_dim": 27 + 32, "pose_dim": int(first["pose"].shape[1]),
         "clips": meta_clips, "frames": frames, "hours": frames / 20 / 3600, "skeleton": skeleton,
+        "keyword_classes": keyword_classes,
         "word_view": {"live": "clip{i}_speech (lookahead 1, seeded recognition delays)",
                       "far": f"clip{{i}}_speech_far (lookahead {FAR_LOOKAHEAD}, the same delays)",
                       "offline": "clip{i}_speech_offline (every word on the frames it spans)"},
