@@ -171,6 +171,49 @@ def load_eval_clip(files, skeleton: dict, condition: str = "clean", condition_se
     return EvalClip(files.name, audio, words, mel, vad, np.asarray(modes, np.int64), gt)
 
 
+KEYWORD_HEARD_S = 0.3   # keyword_spotter_rate: the class named by a word's first 0.3 s (+ one frame)
+
+
+def keyword_spotter_rate(ckpt, clips: list[EvalClip], heard_s: float = KEYWORD_HEARD_S) -> dict | None:
+    """How often the checkpoint's keyword spotter names a lexicon word's class from the word's first
+    heard_s of audio (the clip's audio under the condition), as the live 50 ms path hears it: class
+    log-probabilities summed over the word's first frame ... first + heard_s * FPS + 1 (a pose at
+    lookahead 1 reads one frame more). None without a spotter. {"rate", "words", "chance"}."""
+    import torch
+
+    from bodyformer.model.data.prepare import keyword_frames
+    from bodyformer.model.speech.mel import log_mel
+    from bodyformer.model.speech.words import word_frame_span
+
+    model = ckpt.model
+    if getattr(model, "keyword_spotter", None) is None:
+        return None
+    mean = np.asarray(ckpt.stats["speech_mean"], np.float32)
+    std = np.asarray(ckpt.stats["speech_std"], np.float32)
+    upto = int(round(heard_s * FPS)) + 1
+    hits = words = 0
+    classes = None
+    for clip in clips:
+        mel = log_mel(clip.audio)
+        speech = np.zeros((len(mel), len(mean)), np.float32)
+        speech[:, :mel.shape[1]] = mel
+        speech = (speech - mean) / std
+        speech[:, mel.shape[1]:] = 0.0
+        with torch.no_grad():
+            logp = torch.log_softmax(model.spot_keywords(torch.from_numpy(speech)[None]), -1)[0].numpy()
+        labels, classes = keyword_frames(clip.words, len(mel))
+        for w in clip.words:
+            first, stop = word_frame_span(w.start_s, w.end_s, len(mel))
+            if stop <= first or labels[first] == 0:
+                continue
+            named = 1 + int(np.argmax(logp[first:min(len(mel), first + upto + 1), 1:].sum(0)))
+            hits += int(named == labels[first])
+            words += 1
+    if not words:
+        return None
+    return {"rate": hits / words, "words": words, "chance": 1.0 / len(classes), "heard_s": heard_s}
+
+
 def mode_accuracy(clips: list[EvalClip]) -> float | None:
     """Frame accuracy of the modes heard from each clip's (degraded) audio against its words' modes."""
     from bodyformer.model.speech.mel import log_mel
@@ -647,6 +690,7 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
         "audio_s": float(sum(len(c.audio) for c in clips) / 16000), "frames": int(sum(c.frames for c in clips)),
         "seeds": list(range(seeds)), "lookahead_ms": lookahead_ms,
         "condition": condition, "condition_seed": condition_seed, "mode_accuracy": mode_accuracy(clips),
+        "keyword_spotter": keyword_spotter_rate(ckpt, clips),
         "checkpoint": str(ckpt.path) if ckpt.path else None,
         "offline_checkpoint": str(offline_ckpt.path) if offline_ckpt is not None and offline_ckpt.path else None,
         "extractor": extractor_info, "semantics": sem_summary,
@@ -721,6 +765,10 @@ def format_table(result: dict) -> str:
               f"gesture semantics (sem): chance {_fmt(sem['chance'])}, always-commonest-class "
               f"{_fmt(sem['majority_rate'])}" if sem["chance"] is not None
               else f"gesture semantics (sem): not available ({sem['note'] or 'no lexicon words in the split'})"]
+    spot = result.get("keyword_spotter")
+    if spot:
+        lines.append(f"keyword spotter: names the class of {100 * spot['rate']:.0f} % of {spot['words']} lexicon words "
+                     f"from their first {spot['heard_s']:.1f} s of audio (chance {100 * spot['chance']:.0f} %)")
     return "\n".join(lines)
 
 

@@ -84,6 +84,7 @@ def test_every_system_and_field_is_there(result):
     # the tiny skeleton has none of the joints the corpus semantics measure reads: null, with the reason
     assert result["semantics"]["available"] is False and "skeleton" in result["semantics"]["note"]
     assert all(r["semantics_rate"] is None for r in result["systems"].values())
+    assert result["keyword_spotter"] is None                         # the tiny checkpoint has none
     json.dumps(result, allow_nan=False)                               # standard JSON: no NaN anywhere
 
 
@@ -238,3 +239,28 @@ def test_the_upper_body_view_ignores_the_stance(tiny_checkpoint):
     j = joint_of["LeftLowerArm"]
     clip.local_rot[:, j] = axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]), 1.0) @ clip.local_rot[:, j]
     assert np.abs(view(clip) - base).max() > 0.01
+
+
+def test_the_keyword_spotter_rate_counts_the_lexicon_words_it_names(tiny_checkpoint):
+    """A spotter that always names "wave" is right on exactly the wave words of a transcript."""
+    import types
+
+    import torch
+
+    from bodyformer.model.speech.transcripts import Word
+    from bodyformer.model.synth import load_model
+
+    ckpt = load_model(tiny_checkpoint)
+    model = ckpt.model
+    classes = sorted(["bow", "call", "guide", "raise", "respond", "wave"])
+    model.add_keyword_spotter(len(classes))
+    with torch.no_grad():
+        model.keyword_spotter.out.weight.zero_()
+        model.keyword_spotter.out.bias.zero_()
+        model.keyword_spotter.out.bias[1 + classes.index("wave")] = 5.0
+    words = [Word("hello", 0.5, 0.9), Word("thanks", 1.5, 1.9), Word("look", 2.5, 2.8), Word("goodbye", 3.5, 4.0),
+             Word("cat", 4.5, 4.8)]
+    audio = np.random.default_rng(0).normal(0, 0.05, 16000 * 5).astype(np.float32)
+    clip = types.SimpleNamespace(audio=audio, words=words)
+    out = ev.keyword_spotter_rate(types.SimpleNamespace(model=model, stats=ckpt.stats), [clip])
+    assert out["words"] == 4 and out["rate"] == pytest.approx(2 / 4) and out["chance"] == pytest.approx(1 / 6)
