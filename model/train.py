@@ -275,7 +275,7 @@ def word_noise(words: np.ndarray, sigma: float, rng: np.random.Generator) -> np.
 
 
 def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, augment: float = 0.0,
-                  word_sigma: float = 0.0):
+                  word_sigma: float = 0.0, word_dropout: float = 0.0):
     import torch
 
     class Crops(torch.utils.data.Dataset):
@@ -320,6 +320,13 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
                 if c.get("speech_far") is not None:     # same (augmented) audio, the far word view
                     far = speech.copy()
                     far[:n, 27:] = (c["speech_far"][s:e, 27:] - data.speech_mean[27:]) / data.speech_std[27:]
+                if word_dropout > 0 and np.random.default_rng([seed, self.epoch, idx, 13]).random() < word_dropout:
+                    # no recognised word reaches this crop (as at 50 ms lookahead, where words come late):
+                    # the words' raw features are zero, as on frames without a word
+                    no_word = -data.speech_mean[27:] / data.speech_std[27:]
+                    speech[:n, 27:] = no_word
+                    if far is not None:
+                        far[:n, 27:] = no_word
                 if word_sigma > 0:
                     present = np.any(raw[:, 27:] != 0, axis=1)
                     noisy = word_noise(speech[:n, 27:], word_sigma, np.random.default_rng([seed, self.epoch, idx, 11]))
@@ -509,6 +516,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="cross-modal joint loss: frames within 0.5 s of a lexicon word's onset "
                              "(the cache's clip{i}_lexicon) weigh 1 + W instead of 1, so the few frames "
                              "where a word calls for a gesture count in the fit; default 0, the paper's")
+    parser.add_argument("--word-dropout", type=float, default=0.0, metavar="P",
+                        help="share of training crops whose word features are all removed (as if no word "
+                             "were recognised in time, which is the rule at 50 ms lookahead), so the model "
+                             "learns what the sound and the keyword spotter tell; default 0")
     parser.add_argument("--keyword-weight", type=float, default=0.0, metavar="W",
                         help="cross-modal stage: add W x the cross-entropy of a keyword spotter on the mel that names, "
                              "per frame, the lexicon gesture class being spoken (the cache's clip{i}_keyword; "
@@ -718,6 +729,7 @@ def _trained_info(args, progress, device, seconds, speech_view: str = "live") ->
             "word_noise": float(getattr(args, "word_noise", 0.0)),
             "lexicon_weight": float(getattr(args, "lexicon_weight", 0.0)),
             "keyword_weight": float(getattr(args, "keyword_weight", 0.0)),
+            "word_dropout": float(getattr(args, "word_dropout", 0.0)),
             "motion_dropout": float(getattr(args, "motion_dropout", DROPOUT_END)),
             "magnitude_weight": float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
             "envelope_weight": float(getattr(args, "envelope_weight", 0.0)),
@@ -739,7 +751,7 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
                 "crossmodal": "both speech and motion"}[stage]
         raise UserError(f"{args.data} has no training clips with {what} for stage {stage}.")
     dataset = _crop_dataset(data, clips, args.seq_frames, args.seed, float(getattr(args, "augment", 0.0)),
-                            float(getattr(args, "word_noise", 0.0)))
+                            float(getattr(args, "word_noise", 0.0)), float(getattr(args, "word_dropout", 0.0)))
     if dist_info.world > 1:
         sampler = torch.utils.data.distributed.DistributedSampler(dataset, seed=args.seed)
     else:

@@ -373,3 +373,21 @@ def test_keyword_weight_trains_a_spotter_and_fine_tunes_add_one(tiny_config, tmp
     with pytest.raises(UserError, match="keyword labels"):
         train_mod.run(make_args(plain, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
                                 batch_size=4, seq_frames=32, device="cpu", keyword_weight=1.0))
+
+
+def test_word_dropout_removes_every_word_of_some_crops_and_keeps_the_audio():
+    data = synthetic_data(n_clips=2)
+    plain = train_mod._crop_dataset(data, data.clips, 48, seed=3)
+    dropped = train_mod._crop_dataset(data, data.clips, 48, seed=3, word_dropout=0.5)
+    no_word = -data.speech_mean[27:] / data.speech_std[27:]
+    gone = kept = 0
+    for i in range(len(plain)):
+        a, b = plain[i], dropped[i]
+        np.testing.assert_array_equal(a["speech"][:, :27], b["speech"][:, :27])        # the audio stays
+        if np.allclose(b["speech"][:, 27:], no_word):
+            gone += 1
+            assert not np.allclose(a["speech"][:, 27:], no_word)                         # it had words
+        else:
+            kept += 1
+            np.testing.assert_array_equal(a["speech"], b["speech"])
+    assert gone > 0 and kept > 0
