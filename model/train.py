@@ -601,6 +601,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.batch_size < 1 or args.seq_frames < 2:
         raise UserError("--batch-size must be >= 1 and --seq-frames >= 2.")
+    if not 0.0 <= float(getattr(args, "word_dropout", 0.0)) <= 1.0:
+        raise UserError("--word-dropout is a share of the crops: give a value from 0 to 1.")
     for flag in ("magnitude_weight", "envelope_weight", "kl_scale", "keyword_weight"):
         if float(getattr(args, flag, 0.0)) < 0:
             raise UserError(f"--{flag.replace('_', '-')} must be >= 0 (a negative weight rewards the error).")

@@ -391,3 +391,9 @@ def test_word_dropout_removes_every_word_of_some_crops_and_keeps_the_audio():
             kept += 1
             np.testing.assert_array_equal(a["speech"], b["speech"])
     assert gone > 0 and kept > 0
+
+
+def test_a_word_dropout_outside_0_to_1_is_a_one_line_error(cache, tiny_config, tmp_path):
+    with pytest.raises(UserError, match="word-dropout"):
+        train_mod.run(make_args(cache, tmp_path / "run", config=tiny_config, stage="crossmodal", steps=1,
+                                batch_size=4, seq_frames=32, device="cpu", word_dropout=1.5))
