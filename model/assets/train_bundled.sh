@@ -20,6 +20,8 @@ STEPS_LEXICON3=${STEPS_LEXICON3:-1800}
 STEPS_WITHIN=${STEPS_WITHIN:-1500}
 STEPS_WITHIN2=${STEPS_WITHIN2:-1500}
 STEPS_WITHIN3=${STEPS_WITHIN3:-1500}
+STEPS_KEYWORD=${STEPS_KEYWORD:-2500}
+STEPS_KEYWORD2=${STEPS_KEYWORD2:-2000}
 TRAIN_ARGS=${TRAIN_ARGS:---batch-size 16 --seq-frames 120 --save-every 100 --augment 0.5}
 CORPUS=corpus/bandai-voices
 CACHE=cache/bandai-voices
@@ -66,5 +68,13 @@ $BF train --data $CACHE --out runs/live-within2 --init runs/live-within/model.pt
 $BF train --data $CACHE --out runs/live-within3 --init runs/live-within2/model.pt \
   --stage crossmodal --steps "$STEPS_WITHIN3" $TRAIN_ARGS --lr 2e-4 --warmup 30 --motion-dropout 1 --envelope-weight 0 \
   --lexicon-weight 10 --joint-space within
-cp runs/live-within3/model.pt model/assets/bodyformer-live.pt
+# a keyword spotter on the mel (model/keyword_spotter.py): the lexicon class from the sound, in time
+$BF train --data $CACHE --out runs/live-keyword --init runs/live-within3/model.pt \
+  --stage crossmodal --steps "$STEPS_KEYWORD" $TRAIN_ARGS --lr 3e-4 --warmup 50 --motion-dropout 1 --envelope-weight 0 \
+  --lexicon-weight 10 --joint-space within --keyword-weight 10
+# ... and half the crops without words, as at 50 ms lookahead, so the decoder uses what the spotter hears
+$BF train --data $CACHE --out runs/live-keyword2 --init runs/live-keyword/model.pt \
+  --stage crossmodal --steps "$STEPS_KEYWORD2" $TRAIN_ARGS --lr 3e-4 --warmup 50 --motion-dropout 1 --envelope-weight 0 \
+  --lexicon-weight 10 --joint-space within --keyword-weight 10 --word-dropout 0.5
+cp runs/live-keyword2/model.pt model/assets/bodyformer-live.pt
 echo "bundled checkpoint: model/assets/bodyformer-live.pt"
