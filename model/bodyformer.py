@@ -291,10 +291,12 @@ class BodyFormer(nn.Module):
         nn.init.zeros_(self.keyword_in.weight)
         nn.init.zeros_(self.keyword_in.bias)
 
-    def spot_keywords(self, speech):
-        """Normalised speech (B, T, 59) -> keyword logits (B, T, 1 + K) from its mel columns."""
-        mel = (speech * self.feature_mask)[..., : self.cfg.mel_dim]
-        return self.keyword_spotter(mel)
+    def spot_keywords(self, speech, past=None):
+        """Normalised speech (B, T, 59) -> keyword logits (B, T, 1 + K) from its mel columns;
+        `past` (B, keyword_spotter.RECEPTIVE_FIELD - 1, 59): the speech before it (None: zeros)."""
+        def mel(x):
+            return (x * self.feature_mask)[..., : self.cfg.mel_dim]
+        return self.keyword_spotter(mel(speech), None if past is None else mel(past))
 
     def embed_speech(self, speech, frames: Frames, keyword_logits=None):
         """With a keyword spotter, its class probabilities are added to the projected speech;

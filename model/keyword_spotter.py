@@ -12,7 +12,7 @@ Conventions
   - Causal: frame t's logits depend on mel frames t - RECEPTIVE_FIELD + 1 ... t only; frames before
     the start of a sequence count as zeros (the normalised mean, silence-like), in training crops and
     in a stream alike, so `StreamingEncoder` reproduces a whole-sequence pass by keeping the last
-    RECEPTIVE_FIELD - 1 mel frames.
+    RECEPTIVE_FIELD - 1 frames and passing them as `past`.
   - Layers: a 1x1 input projection, then residual blocks relu(LayerNorm(dilated conv)), kernel
     KERNEL, dilations DILATIONS, each "valid" (no padding inside): the input is padded once with
     RECEPTIVE_FIELD - 1 zero frames, and each block's output is its last frames. LayerNorm is over
@@ -48,9 +48,13 @@ class KeywordSpotter(nn.Module):
         self.blocks = nn.ModuleList(_Block(HIDDEN, d) for d in DILATIONS)
         self.out = nn.Conv1d(HIDDEN, n_classes + 1, 1)
 
-    def forward(self, mel):
-        """(B, T, mel_dim) normalised log-mel -> (B, T, 1 + n_classes) logits."""
-        mel = nn.functional.pad(mel, (0, 0, RECEPTIVE_FIELD - 1, 0))      # the zero past
+    def forward(self, mel, past=None):
+        """(B, T, mel_dim) normalised log-mel -> (B, T, 1 + n_classes) logits. `past` (B,
+        RECEPTIVE_FIELD - 1, mel_dim): the mel frames before these (a stream's); None: zeros."""
+        if past is None:
+            mel = nn.functional.pad(mel, (0, 0, RECEPTIVE_FIELD - 1, 0))  # the zero past
+        else:
+            mel = torch.cat([past, mel], dim=1)
         h = self.inp(mel.transpose(1, 2))
         for block in self.blocks:
             h = block(h)

@@ -162,9 +162,8 @@ class StreamingEncoder:
         mask = band_mask(q_idx, k_idx, self.window - 1, 0, self.slopes).to(speech.device)
         keyword_logits = None
         if self.spot_past is not None:
-            context = torch.cat([self.spot_past, speech])
-            keyword_logits = m.spot_keywords(context[None])[:, -C:]
-            self.spot_past = context[-(RECEPTIVE_FIELD - 1):]
+            keyword_logits = m.spot_keywords(speech[None], self.spot_past[None])
+            self.spot_past = torch.cat([self.spot_past, speech])[-(RECEPTIVE_FIELD - 1):]
         x = m.embed_speech(speech[None], frames, keyword_logits)
         for i, layer in enumerate(m.enc_layers):
             x, new_kv = layer(x, mask, past_kv=self.caches[i])
