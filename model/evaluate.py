@@ -181,33 +181,33 @@ def keyword_spotter_rate(ckpt, clips: list[EvalClip], heard_s: float = KEYWORD_H
     lookahead 1 reads one frame more). None without a spotter. {"rate", "words", "chance"}."""
     import torch
 
-    from bodyformer.model.data.prepare import keyword_frames
+    from bodyformer.model.corpus.lexicon import load_lexicon
     from bodyformer.model.speech.mel import log_mel
     from bodyformer.model.speech.words import word_frame_span
 
     model = ckpt.model
     if getattr(model, "keyword_spotter", None) is None:
         return None
-    mean = np.asarray(ckpt.stats["speech_mean"], np.float32)
-    std = np.asarray(ckpt.stats["speech_std"], np.float32)
-    upto = int(round(heard_s * FPS)) + 1
+    lexicon = load_lexicon()
+    classes = lexicon.classes                     # the spotter's classes 1..K (prepare.keyword_frames)
+    mel_dim = model.cfg.mel_dim
+    mel_mean = np.asarray(ckpt.stats["speech_mean"], np.float32)[:mel_dim]
+    mel_std = np.asarray(ckpt.stats["speech_std"], np.float32)[:mel_dim]
+    heard = int(round(heard_s * FPS)) + 1         # frames after the first that count
     hits = words = 0
-    classes = None
     for clip in clips:
-        mel = log_mel(clip.audio)
-        speech = np.zeros((len(mel), len(mean)), np.float32)
-        speech[:, :mel.shape[1]] = mel
-        speech = (speech - mean) / std
-        speech[:, mel.shape[1]:] = 0.0
+        mel = (log_mel(clip.audio) - mel_mean) / mel_std
+        speech = np.zeros((len(mel), model.cfg.speech_dim), np.float32)
+        speech[:, :mel_dim] = mel                     # the spotter reads the mel columns only
         with torch.no_grad():
             logp = torch.log_softmax(model.spot_keywords(torch.from_numpy(speech)[None]), -1)[0].numpy()
-        labels, classes = keyword_frames(clip.words, len(mel))
         for w in clip.words:
+            cls = lexicon.lookup(w.text)
             first, stop = word_frame_span(w.start_s, w.end_s, len(mel))
-            if stop <= first or labels[first] == 0:
+            if cls is None or stop <= first:
                 continue
-            named = 1 + int(np.argmax(logp[first:min(len(mel), first + upto + 1), 1:].sum(0)))
-            hits += int(named == labels[first])
+            named = classes[int(np.argmax(logp[first:first + heard + 1, 1:].sum(0)))]
+            hits += int(named == cls)
             words += 1
     if not words:
         return None

@@ -258,7 +258,8 @@ def test_the_keyword_spotter_rate_counts_the_lexicon_words_it_names(tiny_checkpo
         model.keyword_spotter.out.weight.zero_()
         model.keyword_spotter.out.bias.zero_()
         model.keyword_spotter.out.bias[1 + classes.index("wave")] = 5.0
-    words = [Word("hello", 0.5, 0.9), Word("thanks", 1.5, 1.9), Word("look", 2.5, 2.8), Word("goodbye", 3.5, 4.0),
+    # "cat" starts where "hello" ends, inside its last frame: it is no lexicon word and must not count
+    words = [Word("hello", 0.5, 0.91), Word("cat", 0.91, 1.2), Word("thanks", 1.5, 1.9), Word("look", 2.5, 2.8), Word("goodbye", 3.5, 4.0),
              Word("cat", 4.5, 4.8)]
     audio = np.random.default_rng(0).normal(0, 0.05, 16000 * 5).astype(np.float32)
     clip = types.SimpleNamespace(audio=audio, words=words)
