@@ -291,12 +291,17 @@ class BodyFormer(nn.Module):
         nn.init.zeros_(self.keyword_in.weight)
         nn.init.zeros_(self.keyword_in.bias)
 
-    def spot_keywords(self, speech, past=None):
-        """Normalised speech (B, T, 59) -> keyword logits (B, T, 1 + K) from its mel columns;
-        `past` (B, keyword_spotter.RECEPTIVE_FIELD - 1, 59): the speech before it (None: zeros)."""
-        def mel(x):
-            return (x * self.feature_mask)[..., : self.cfg.mel_dim]
-        return self.keyword_spotter(mel(speech), None if past is None else mel(past))
+    def _spotter_mel(self, speech):
+        return (speech * self.feature_mask)[..., : self.cfg.mel_dim]
+
+    def spot_keywords(self, speech):
+        """Normalised speech (B, T, 59) -> keyword logits (B, T, 1 + K) from its mel columns."""
+        return self.keyword_spotter(self._spotter_mel(speech))
+
+    def spot_keywords_step(self, speech, state):
+        """A stream's next frames (B, C, 59) and the spotter's state (KeywordSpotter.initial_state)
+        -> (logits (B, C, 1 + K), the next state)."""
+        return self.keyword_spotter.step(self._spotter_mel(speech), state)
 
     def embed_speech(self, speech, frames: Frames, keyword_logits=None):
         """With a keyword spotter, its class probabilities are added to the projected speech;

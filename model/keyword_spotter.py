@@ -11,8 +11,10 @@ Conventions
     class 0 = no lexicon word, 1..K = the cache's ``keyword_classes`` in order.
   - Causal: frame t's logits depend on mel frames t - RECEPTIVE_FIELD + 1 ... t only; frames before
     the start of a sequence count as zeros (the normalised mean, silence-like), in training crops and
-    in a stream alike, so `StreamingEncoder` reproduces a whole-sequence pass by keeping the last
-    RECEPTIVE_FIELD - 1 frames and passing them as `past`.
+    in a stream alike. A stream (`StreamingEncoder`) runs `step` on each new frame with a state of
+    each block's last `pad` input frames (`initial_state`: the layers' response to the zero past), so
+    a frame costs one output per layer instead of a pass over the whole receptive field, and the
+    stream equals the whole-sequence pass.
   - Layers: a 1x1 input projection, then residual blocks relu(LayerNorm(dilated conv)), kernel
     KERNEL, dilations DILATIONS, each "valid" (no padding inside): the input is padded once with
     RECEPTIVE_FIELD - 1 zero frames, and each block's output is its last frames. LayerNorm is over
@@ -48,14 +50,29 @@ class KeywordSpotter(nn.Module):
         self.blocks = nn.ModuleList(_Block(HIDDEN, d) for d in DILATIONS)
         self.out = nn.Conv1d(HIDDEN, n_classes + 1, 1)
 
-    def forward(self, mel, past=None):
-        """(B, T, mel_dim) normalised log-mel -> (B, T, 1 + n_classes) logits. `past` (B,
-        RECEPTIVE_FIELD - 1, mel_dim): the mel frames before these (a stream's); None: zeros."""
-        if past is None:
-            mel = nn.functional.pad(mel, (0, 0, RECEPTIVE_FIELD - 1, 0))  # the zero past
-        else:
-            mel = torch.cat([past, mel], dim=1)
+    def forward(self, mel):
+        """(B, T, mel_dim) normalised log-mel -> (B, T, 1 + n_classes) logits; zeros before frame 0."""
+        logits, _ = self.step(mel, self.initial_state(mel.shape[0], mel.device))
+        return logits
+
+    def initial_state(self, batch: int = 1, device=None) -> list:
+        """Before the first frame: per block, its last `pad` input frames (B, HIDDEN, pad) as the zero
+        past gives them."""
+        h = self.inp(torch.zeros(batch, self.inp.in_channels, RECEPTIVE_FIELD - 1, device=device))
+        state = []
+        for i, block in enumerate(self.blocks):
+            state.append(h[..., h.shape[-1] - block.pad:])
+            if i + 1 < len(self.blocks):           # the last block's input is exactly its state
+                h = block(h)
+        return state
+
+    def step(self, mel, state: list):
+        """(B, C, mel_dim) the next C frames, the state before them -> (logits (B, C, 1 + n_classes),
+        the state after them)."""
         h = self.inp(mel.transpose(1, 2))
-        for block in self.blocks:
+        after = []
+        for block, before in zip(self.blocks, state):
+            h = torch.cat([before, h], dim=-1)
+            after.append(h[..., h.shape[-1] - block.pad:])
             h = block(h)
-        return self.out(h).transpose(1, 2)
+        return self.out(h).transpose(1, 2), after

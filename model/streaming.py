@@ -36,7 +36,6 @@ import numpy as np
 import torch
 
 from bodyformer.model.bodyformer import BodyFormer, Frames
-from bodyformer.model.keyword_spotter import RECEPTIVE_FIELD
 
 
 # -- masks -----------------------------------------------------------------------------------
@@ -145,12 +144,10 @@ class StreamingEncoder:
         self.caches = [None] * len(model.enc_layers)
         self.slopes = model.attention_slopes()       # None without the relative bias
         self.n = 0                                   # frames encoded so far
-        # the keyword spotter's causal context: its last RECEPTIVE_FIELD - 1 speech frames (zeros
-        # before the stream's start, as a whole-sequence pass pads them)
-        self.spot_past = None
+        # the keyword spotter's causal context, cached per layer (KeywordSpotter.step)
+        self.spot_state = None
         if model.keyword_spotter is not None:
-            self.spot_past = torch.zeros(RECEPTIVE_FIELD - 1, model.cfg.speech_dim,
-                                         device=next(model.parameters()).device)
+            self.spot_state = model.keyword_spotter.initial_state(1, next(model.parameters()).device)
 
     def step(self, speech: torch.Tensor, frames: Frames) -> torch.Tensor:
         """speech (C, 59), frames (1, C) -> encoder states (C, d)."""
@@ -161,9 +158,8 @@ class StreamingEncoder:
         k_idx = torch.arange(self.n - past, self.n + C)
         mask = band_mask(q_idx, k_idx, self.window - 1, 0, self.slopes).to(speech.device)
         keyword_logits = None
-        if self.spot_past is not None:
-            keyword_logits = m.spot_keywords(speech[None], self.spot_past[None])
-            self.spot_past = torch.cat([self.spot_past, speech])[-(RECEPTIVE_FIELD - 1):]
+        if self.spot_state is not None:
+            keyword_logits, self.spot_state = m.spot_keywords_step(speech[None], self.spot_state)
         x = m.embed_speech(speech[None], frames, keyword_logits)
         for i, layer in enumerate(m.enc_layers):
             x, new_kv = layer(x, mask, past_kv=self.caches[i])

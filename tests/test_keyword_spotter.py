@@ -43,3 +43,20 @@ def test_adding_a_spotter_leaves_the_encoder_as_it_was_until_trained():
         assert (m.encode(speech, frames, mask) - before).abs().max().item() > 1e-3
     logits = m.spot_keywords(speech)
     assert logits.shape == (1, 40, 7) and np.isfinite(logits.detach().numpy()).all()
+
+
+def test_a_stream_of_steps_equals_the_whole_sequence_pass():
+    """step() with the per-layer state, one frame or a few at a time, gives the whole pass's logits."""
+    torch.manual_seed(1)
+    spotter = KeywordSpotter(27, 6).eval()
+    mel = torch.randn(2, 70, 27)
+    with torch.no_grad():
+        whole = spotter(mel)
+        state, parts, t = spotter.initial_state(2), [], 0
+        for size in (1, 1, 3, 1, 5, 20, 1, 38):
+            logits, state = spotter.step(mel[:, t:t + size], state)
+            parts.append(logits)
+            t += size
+    assert t == 70
+    assert (torch.cat(parts, 1) - whole).abs().max().item() < 1e-5
+    assert [s.shape[-1] for s in state] == [2 * d for d in (1, 2, 4, 8, 1, 2)]
