@@ -82,6 +82,11 @@ DROPOUT_START, DROPOUT_END = 1.0, 0.6
 # losses.WEIGHT_MAGNITUDE (lambda2 of eq. 10), named here too so that `--help` need not import torch
 PAPER_MAGNITUDE_WEIGHT = 0.3
 KEYWORD_LR_SCALE = 5.0  # the keyword spotter's learning rate over the run's (_param_groups)
+# --keyword-splice: a spotter sequence is cut from pieces of random training clips, each piece
+# KEYWORD_PIECE_FRAMES long (uniform, end exclusive) and starting 0 .. KEYWORD_PIECE_LEAD - 1 frames
+# before a word onset (the start of a lexicon word's label run, or of speech after silence)
+KEYWORD_PIECE_FRAMES = (10, 60)
+KEYWORD_PIECE_LEAD = 4
 FAR_VIEW_FROM = 10   # batches drawn with a lookahead above this read the cache's far word view (lookahead 20)
 WEIGHT_DECAY = 1e-2
 BETAS = (0.9, 0.999)
@@ -274,8 +279,42 @@ def word_noise(words: np.ndarray, sigma: float, rng: np.random.Generator) -> np.
     return out + noise[word_id]
 
 
+def piece_onsets(keyword: np.ndarray, modes: np.ndarray) -> np.ndarray:
+    """Frames where a piece of a spliced spotter sequence may begin: frame 0, each start of a lexicon
+    word's label run (keyword changes to a class > 0) and each start of speech after silence (mode 0
+    -> speaking)."""
+    k, m = np.asarray(keyword), np.asarray(modes)
+    word = np.flatnonzero((k[1:] > 0) & (k[1:] != k[:-1])) + 1
+    speech = np.flatnonzero((m[1:] > 0) & (m[:-1] == 0)) + 1
+    return np.unique(np.concatenate([[0], word, speech])).astype(np.int64)
+
+
+def splice_pieces(sources: list, seq_frames: int, rng: np.random.Generator, augment_piece=None):
+    """--keyword-splice: one spotter training sequence of seq_frames frames made of pieces of random
+    clips, each starting just before a word onset, so that the spotter hears each word after some
+    other clip's context and cannot name the class from the sentence it was recorded in (trained on
+    whole sentences it learns them: 97 % on training sentences, 58 % on new ones).
+
+    sources: (speech (T, D) raw, keyword (T,) labels, onsets from piece_onsets) per clip;
+    augment_piece(piece) -> piece, optional, is applied to each piece (a room, a device per piece).
+    Returns (speech (seq_frames, D) raw, keyword (seq_frames,)): the pieces back to back."""
+    lo, hi = KEYWORD_PIECE_FRAMES
+    parts, labels, n = [], [], 0
+    while n < seq_frames:
+        speech, keyword, onsets = sources[int(rng.integers(len(sources)))]
+        start = max(0, int(rng.choice(onsets)) - int(rng.integers(0, KEYWORD_PIECE_LEAD)))
+        piece = speech[start:start + int(rng.integers(lo, hi))]
+        if not len(piece):
+            continue
+        parts.append(augment_piece(piece) if augment_piece is not None else piece)
+        labels.append(keyword[start:start + len(piece)])
+        n += len(piece)
+    return (np.concatenate(parts)[:seq_frames].astype(np.float32),
+            np.concatenate(labels)[:seq_frames].astype(np.int64))
+
+
 def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, augment: float = 0.0,
-                  word_sigma: float = 0.0, word_dropout: float = 0.0):
+                  word_sigma: float = 0.0, word_dropout: float = 0.0, keyword_splice: float = 0.0):
     import torch
 
     class Crops(torch.utils.data.Dataset):
@@ -290,6 +329,9 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
                 for s in range(0, max(1, T - seq_frames + 1), self.hop):
                     self.items.append((ci, s))
             self.speech_dim, self.pose_dim = data.speech_dim, data.pose_dim
+            self.splice_sources = [(c["speech"], c["keyword"], piece_onsets(c["keyword"], c["modes"]))
+                                   for c in clips if c["has_speech"] and c.get("keyword") is not None] \
+                if keyword_splice > 0 else []
 
         def set_epoch(self, epoch: int):
             self.epoch = int(epoch)
@@ -353,9 +395,25 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
                 keyword[:n] = c["keyword"][s:e]
             is_start = np.zeros(S, bool)
             is_start[0] = s == 0
-            return {"speech": speech, "pose": pose, "prev_pose": prev, "modes": modes,
+            item = {"speech": speech, "pose": pose, "prev_pose": prev, "modes": modes,
                     "tprime": tprime, "valid": valid, "is_start": is_start, "lexicon": lexicon,
                     "keyword": keyword, "speech_far": far}
+            if self.splice_sources:
+                item["splice_speech"], item["splice_keyword"] = self._spliced(idx)
+            return item
+
+        def _spliced(self, idx):
+            """The item's spliced spotter sequence (splice_pieces), normalised; each piece augmented
+            with probability `augment`, as crops are."""
+            srng = np.random.default_rng([seed, self.epoch, idx, 17])
+
+            def augment_piece(piece):
+                if augment > 0 and srng.random() < augment:
+                    donor = self.splice_sources[int(srng.integers(len(self.splice_sources)))][0]
+                    return _augment_mel(piece, 27, srng, donor[:, :27])
+                return piece
+            raw, keyword = splice_pieces(self.splice_sources, seq_frames, srng, augment_piece)
+            return (raw - data.speech_mean) / data.speech_std, keyword
 
     return Crops()
 
@@ -364,7 +422,7 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
 
 def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
                       weight_envelope: float = 0.0, joint_dim_weights=None, weight_lexicon: float = 0.0,
-                      weight_keyword: float = 0.0):
+                      weight_keyword: float = 0.0, keyword_splice: float = 0.0):
     import torch
     from bodyformer.model import losses
     from bodyformer.model.bodyformer import Frames
@@ -420,6 +478,11 @@ def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
             if weight_keyword:
                 logits = out["keyword_logits"]
                 lk = losses.keyword_loss(logits, batch["keyword"], valid)
+                if keyword_splice > 0:          # the spliced sequences: words out of their sentences
+                    spliced = losses.spec_augment(batch["splice_speech"], gen, mel_dim=cfg.mel_dim)
+                    lk_splice = losses.keyword_loss(m.spot_keywords(spliced), batch["splice_keyword"])
+                    parts["lk_splice"] = lk_splice.detach()
+                    lk = (1.0 - keyword_splice) * lk + keyword_splice * lk_splice
                 loss = loss + weight_keyword * lk
                 spoken = valid & (batch["keyword"] > 0)     # lexicon frames named right, "none" excluded
                 hit = (logits[..., 1:].argmax(-1) + 1 == batch["keyword"]) & spoken
@@ -525,6 +588,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "per frame, the lexicon gesture class being spoken (the cache's clip{i}_keyword; "
                              "losses.keyword_loss), so the model hears a gesture word from its sound "
                              "before the recogniser's late word arrives; default 0 (no spotter)")
+    parser.add_argument("--keyword-splice", type=float, default=0.0, metavar="P",
+                        help="with --keyword-weight: the spotter's loss is P x its loss on sequences spliced "
+                             "from pieces of random clips (each word heard after another clip's context, so "
+                             "the spotter learns words, not training sentences) + (1 - P) x its loss on the "
+                             "crops; default 0 (crops only)")
     parser.add_argument("--joint-space", choices=("normalised", "raw", "within"), default="normalised",
                         help="cross-modal joint loss on z-scored poses (the default; every pose dimension "
                              "weighs the same), in the raw pose space (dimensions weighted by their "
@@ -603,6 +671,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--batch-size must be >= 1 and --seq-frames >= 2.")
     if not 0.0 <= float(getattr(args, "word_dropout", 0.0)) <= 1.0:
         raise UserError("--word-dropout is a share of the crops: give a value from 0 to 1.")
+    if not 0.0 <= float(getattr(args, "keyword_splice", 0.0)) <= 1.0:
+        raise UserError("--keyword-splice is a share of the spotter's loss: give a value from 0 to 1.")
+    if float(getattr(args, "keyword_splice", 0.0)) > 0 and not float(getattr(args, "keyword_weight", 0.0)) > 0:
+        raise UserError("--keyword-splice trains the keyword spotter: give --keyword-weight too.")
     for flag in ("magnitude_weight", "envelope_weight", "kl_scale", "keyword_weight"):
         if float(getattr(args, flag, 0.0)) < 0:
             raise UserError(f"--{flag.replace('_', '-')} must be >= 0 (a negative weight rewards the error).")
@@ -732,6 +804,7 @@ def _trained_info(args, progress, device, seconds, speech_view: str = "live") ->
             "lexicon_weight": float(getattr(args, "lexicon_weight", 0.0)),
             "keyword_weight": float(getattr(args, "keyword_weight", 0.0)),
             "word_dropout": float(getattr(args, "word_dropout", 0.0)),
+            "keyword_splice": float(getattr(args, "keyword_splice", 0.0)),
             "motion_dropout": float(getattr(args, "motion_dropout", DROPOUT_END)),
             "magnitude_weight": float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
             "envelope_weight": float(getattr(args, "envelope_weight", 0.0)),
@@ -753,7 +826,8 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
                 "crossmodal": "both speech and motion"}[stage]
         raise UserError(f"{args.data} has no training clips with {what} for stage {stage}.")
     dataset = _crop_dataset(data, clips, args.seq_frames, args.seed, float(getattr(args, "augment", 0.0)),
-                            float(getattr(args, "word_noise", 0.0)), float(getattr(args, "word_dropout", 0.0)))
+                            float(getattr(args, "word_noise", 0.0)), float(getattr(args, "word_dropout", 0.0)),
+                            float(getattr(args, "keyword_splice", 0.0)) if stage == "crossmodal" else 0.0)
     if dist_info.world > 1:
         sampler = torch.utils.data.distributed.DistributedSampler(dataset, seed=args.seed)
     else:
@@ -777,7 +851,8 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
     step_module = _make_step_module(model, float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
                                     float(getattr(args, "envelope_weight", 0.0)), joint_w,
                                     float(getattr(args, "lexicon_weight", 0.0)),
-                                    float(getattr(args, "keyword_weight", 0.0)) if stage == "crossmodal" else 0.0)
+                                    float(getattr(args, "keyword_weight", 0.0)) if stage == "crossmodal" else 0.0,
+                                    float(getattr(args, "keyword_splice", 0.0)) if stage == "crossmodal" else 0.0)
     step_module.to(device)
     runner = step_module
     if dist_info.world > 1:

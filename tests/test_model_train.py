@@ -397,3 +397,66 @@ def test_a_word_dropout_outside_0_to_1_is_a_one_line_error(cache, tiny_config, t
     with pytest.raises(UserError, match="word-dropout"):
         train_mod.run(make_args(cache, tmp_path / "run", config=tiny_config, stage="crossmodal", steps=1,
                                 batch_size=4, seq_frames=32, device="cpu", word_dropout=1.5))
+
+
+def test_piece_onsets_are_word_label_starts_and_speech_starts():
+    keyword = np.array([0, 0, 2, 2, 0, 1, 1, 3, 0, 0])
+    modes = np.array([0, 1, 1, 1, 0, 0, 2, 2, 2, 0])
+    # frame 0; label runs of a class start at 2, 5 and 7 (1 -> 3 is a new word); speech starts at 1 and 6
+    assert train_mod.piece_onsets(keyword, modes).tolist() == [0, 1, 2, 5, 6, 7]
+
+
+def test_splice_pieces_cut_real_clip_pieces_that_keep_their_labels_and_are_seeded():
+    """Each piece of a spliced sequence is a run of one clip's frames starting at most LEAD - 1 frames
+    before one of its onsets, with that clip's labels on the same frames; a seed repeats the sequence."""
+    rng = np.random.default_rng(0)
+    sources = []
+    for c in range(3):
+        T = 200
+        speech = np.zeros((T, 5), np.float32)
+        speech[:, 0], speech[:, 1] = c, np.arange(T)                 # which clip, which frame
+        keyword = (rng.random(T) < 0.3).astype(np.int64) * rng.integers(1, 4, T)
+        sources.append((speech, keyword, train_mod.piece_onsets(keyword, np.ones(T, np.int64))))
+    seq, labels = train_mod.splice_pieces(sources, 150, np.random.default_rng(5))
+    assert seq.shape == (150, 5) and labels.shape == (150,)
+    seq2, labels2 = train_mod.splice_pieces(sources, 150, np.random.default_rng(5))
+    np.testing.assert_array_equal(seq, seq2)
+    np.testing.assert_array_equal(labels, labels2)
+    lo, hi = train_mod.KEYWORD_PIECE_FRAMES
+    cuts = [0] + [t for t in range(1, 150) if seq[t, 0] != seq[t - 1, 0] or seq[t, 1] != seq[t - 1, 1] + 1] + [150]
+    assert len(cuts) > 3                                            # several pieces, from several clips
+    assert len({int(seq[a, 0]) for a in cuts[:-1]}) > 1
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        clip, start = int(seq[a, 0]), int(seq[a, 1])
+        speech, keyword, onsets = sources[clip]
+        assert b - a < hi and (b - a >= lo or b == 150 or start + (b - a) == len(speech))
+        assert any(0 <= o - start < train_mod.KEYWORD_PIECE_LEAD for o in onsets)
+        np.testing.assert_array_equal(labels[a:b], keyword[start:start + b - a])
+
+
+def test_keyword_splice_trains_the_spotter_on_spliced_sequences(tiny_config, tmp_path):
+    """--keyword-splice: the crops carry spliced spotter sequences and the run logs their loss, which falls;
+    without --keyword-weight, or outside 0..1, it is a one-line error."""
+    data = synthetic_data(n_clips=3)
+    for c in data.clips:
+        mel = c["speech"][:, :27]
+        c["keyword"] = np.where(mel[:, 1] > np.quantile(mel[:, 1], 0.7), 1 + (mel[:, 0] > np.median(mel[:, 0])), 0)
+    data.keyword_classes = ["bow", "wave"]
+    crops = train_mod._crop_dataset(data, data.clips, 32, seed=1, keyword_splice=1.0)
+    item = crops[0]
+    assert item["splice_speech"].shape == (32, data.speech_dim) and item["splice_keyword"].shape == (32,)
+    assert "splice_speech" not in train_mod._crop_dataset(data, data.clips, 32, seed=1)[0]
+    cache = tmp_path / "cache"
+    data.save(cache)
+    run = tmp_path / "run"
+    assert train_mod.run(make_args(cache, run, config=tiny_config, stage="crossmodal", steps=60, batch_size=4,
+                                   seq_frames=32, device="cpu", motion_dropout=1.0, lr=3e-3, warmup=5,
+                                   keyword_weight=5.0, keyword_splice=1.0, log_every=10)) == 0
+    rows = read_metrics(run)
+    assert rows[-1]["lk_splice"] < 0.7 * rows[0]["lk_splice"]
+    assert load_checkpoint(run / "model.pt").trained["keyword_splice"] == 1.0
+    for bad, match in ((dict(keyword_splice=0.5), "keyword-weight"),
+                       (dict(keyword_weight=1.0, keyword_splice=2.0), "keyword-splice")):
+        with pytest.raises(UserError, match=match):
+            train_mod.run(make_args(cache, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
+                                    batch_size=4, seq_frames=32, device="cpu", **bad))
