@@ -593,6 +593,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "from pieces of random clips (each word heard after another clip's context, so "
                              "the spotter learns words, not training sentences) + (1 - P) x its loss on the "
                              "crops; default 0 (crops only)")
+    parser.add_argument("--keyword-reset", action="store_true",
+                        help="with --init and --keyword-weight: draw the keyword spotter's weights afresh "
+                             "(its way into the model kept), e.g. to retrain one that learned its training "
+                             "sentences with --keyword-splice")
     parser.add_argument("--joint-space", choices=("normalised", "raw", "within"), default="normalised",
                         help="cross-modal joint loss on z-scored poses (the default; every pose dimension "
                              "weighs the same), in the raw pose space (dimensions weighted by their "
@@ -675,6 +679,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--keyword-splice is a share of the spotter's loss: give a value from 0 to 1.")
     if float(getattr(args, "keyword_splice", 0.0)) > 0 and not float(getattr(args, "keyword_weight", 0.0)) > 0:
         raise UserError("--keyword-splice trains the keyword spotter: give --keyword-weight too.")
+    if getattr(args, "keyword_reset", False) and not float(getattr(args, "keyword_weight", 0.0)) > 0:
+        raise UserError("--keyword-reset starts the keyword spotter afresh: give --keyword-weight too.")
     for flag in ("magnitude_weight", "envelope_weight", "kl_scale", "keyword_weight"):
         if float(getattr(args, flag, 0.0)) < 0:
             raise UserError(f"--{flag.replace('_', '-')} must be >= 0 (a negative weight rewards the error).")
@@ -717,7 +723,8 @@ def run(args: argparse.Namespace) -> int:
         cfg = _fine_tune_config(args, cfg)
         model.cfg = cfg
     if float(getattr(args, "keyword_weight", 0.0)) > 0:
-        cfg = _with_keyword_spotter(model, cfg, data, args.data, args.seed)
+        cfg = _with_keyword_spotter(model, cfg, data, args.data, args.seed,
+                                    fresh=bool(getattr(args, "keyword_reset", False)) and not resume)
     speech_only = float(getattr(args, "motion_dropout", DROPOUT_END)) >= 1.0
     if speech_only and cfg.feed_previous_pose:
         cfg = cfg.replace(feed_previous_pose=False)     # inference must not feed poses either
@@ -760,15 +767,21 @@ def _fine_tune_config(args, cfg):
     return cfg
 
 
-def _with_keyword_spotter(model, cfg, data: TrainingData, where, seed: int = 0):
+def _with_keyword_spotter(model, cfg, data: TrainingData, where, seed: int = 0, fresh: bool = False):
     """The config (and `model`, changed in place) with a keyword spotter for the cache's lexicon
-    classes: a fine-tune of a model without one gets a fresh spotter whose way in starts at zero."""
+    classes: a fine-tune of a model without one gets a fresh spotter whose way in starts at zero;
+    `fresh` (--keyword-reset) draws an existing spotter's weights again and keeps its way in."""
     import torch
+    from bodyformer.model.keyword_spotter import KeywordSpotter
     n = len(data.keyword_classes)
     if not n or any(c.get("keyword") is None for c in data.clips):
         raise UserError(f"{where} has no keyword labels (clip{{i}}_keyword); rebuild it with "
                         f"`bodyformer prepare` to train with --keyword-weight.")
     if cfg.n_keyword_classes == n:
+        if fresh:
+            with torch.random.fork_rng():
+                torch.manual_seed(seed)
+                model.keyword_spotter = KeywordSpotter(cfg.mel_dim, n)
         return cfg
     if cfg.n_keyword_classes:
         raise UserError(f"the model's keyword spotter names {cfg.n_keyword_classes} classes but {where} "
@@ -805,6 +818,7 @@ def _trained_info(args, progress, device, seconds, speech_view: str = "live") ->
             "keyword_weight": float(getattr(args, "keyword_weight", 0.0)),
             "word_dropout": float(getattr(args, "word_dropout", 0.0)),
             "keyword_splice": float(getattr(args, "keyword_splice", 0.0)),
+            "keyword_reset": bool(getattr(args, "keyword_reset", False)),
             "motion_dropout": float(getattr(args, "motion_dropout", DROPOUT_END)),
             "magnitude_weight": float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
             "envelope_weight": float(getattr(args, "envelope_weight", 0.0)),

@@ -454,9 +454,20 @@ def test_keyword_splice_trains_the_spotter_on_spliced_sequences(tiny_config, tmp
                                    keyword_weight=5.0, keyword_splice=1.0, log_every=10)) == 0
     rows = read_metrics(run)
     assert rows[-1]["lk_splice"] < 0.7 * rows[0]["lk_splice"]
-    assert load_checkpoint(run / "model.pt").trained["keyword_splice"] == 1.0
+    trained = load_checkpoint(run / "model.pt")
+    assert trained.trained["keyword_splice"] == 1.0
+    # --keyword-reset: a fine-tune draws the spotter's weights again and keeps its way into the model
+    fresh = tmp_path / "fresh"
+    assert train_mod.run(make_args(cache, fresh, init=run / "model.pt", stage="crossmodal", steps=1, batch_size=4,
+                                   seq_frames=32, device="cpu", motion_dropout=1.0, lr=1e-9, warmup=0,
+                                   keyword_weight=5.0, keyword_reset=True)) == 0
+    after = load_checkpoint(fresh / "model.pt")
+    old_w, new_w = trained.model.keyword_spotter.out.weight, after.model.keyword_spotter.out.weight
+    assert (old_w - new_w).abs().max() > 1e-2                       # drawn again, not trained a step
+    assert torch.allclose(trained.model.keyword_in.weight, after.model.keyword_in.weight, atol=1e-6)
     for bad, match in ((dict(keyword_splice=0.5), "keyword-weight"),
-                       (dict(keyword_weight=1.0, keyword_splice=2.0), "keyword-splice")):
+                       (dict(keyword_weight=1.0, keyword_splice=2.0), "keyword-splice"),
+                       (dict(keyword_reset=True), "keyword-weight")):
         with pytest.raises(UserError, match=match):
             train_mod.run(make_args(cache, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
                                     batch_size=4, seq_frames=32, device="cpu", **bad))
