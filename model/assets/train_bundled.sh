@@ -22,6 +22,7 @@ STEPS_WITHIN2=${STEPS_WITHIN2:-1500}
 STEPS_WITHIN3=${STEPS_WITHIN3:-1500}
 STEPS_KEYWORD=${STEPS_KEYWORD:-2500}
 STEPS_KEYWORD2=${STEPS_KEYWORD2:-2000}
+STEPS_KEYWORD3=${STEPS_KEYWORD3:-2000}
 TRAIN_ARGS=${TRAIN_ARGS:---batch-size 16 --seq-frames 120 --save-every 100 --augment 0.5}
 CORPUS=corpus/bandai-voices
 CACHE=cache/bandai-voices
@@ -76,5 +77,9 @@ $BF train --data $CACHE --out runs/live-keyword --init runs/live-within3/model.p
 $BF train --data $CACHE --out runs/live-keyword2 --init runs/live-keyword/model.pt \
   --stage crossmodal --steps "$STEPS_KEYWORD2" $TRAIN_ARGS --lr 3e-4 --warmup 50 --motion-dropout 1 --envelope-weight 0 \
   --lexicon-weight 10 --joint-space within --keyword-weight 10 --word-dropout 0.5
-cp runs/live-keyword2/model.pt model/assets/bodyformer-live.pt
+# ... and the spotter's loss on spliced sequences (words out of their sentences), so it hears words, not sentences
+$BF train --data $CACHE --out runs/live-keyword3 --init runs/live-keyword2/model.pt \
+  --stage crossmodal --steps "$STEPS_KEYWORD3" $TRAIN_ARGS --lr 3e-4 --warmup 50 --motion-dropout 1 --envelope-weight 0 \
+  --lexicon-weight 10 --joint-space within --keyword-weight 10 --word-dropout 0.5 --keyword-splice 1
+cp runs/live-keyword3/model.pt model/assets/bodyformer-live.pt
 echo "bundled checkpoint: model/assets/bodyformer-live.pt"
