@@ -16,9 +16,9 @@ Conventions
     a frame costs one output per layer instead of a pass over the whole receptive field, and the
     stream equals the whole-sequence pass.
   - Layers: a 1x1 input projection, then residual blocks relu(LayerNorm(dilated conv)), kernel
-    KERNEL, dilations DILATIONS, each "valid" (no padding inside): the input is padded once with
-    RECEPTIVE_FIELD - 1 zero frames, and each block's output is its last frames. LayerNorm is over
-    channels per frame (nothing from other frames).
+    KERNEL, dilations DILATIONS, each "valid" (no padding inside): each block reads its state (its
+    last `pad` input frames) followed by the new frames, and its output is as long as the new
+    frames. LayerNorm is over channels per frame (nothing from other frames).
 """
 from __future__ import annotations
 
