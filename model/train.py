@@ -87,6 +87,10 @@ KEYWORD_LR_SCALE = 5.0  # the keyword spotter's learning rate over the run's (_p
 # before a word onset (the start of a lexicon word's label run, or of speech after silence)
 KEYWORD_PIECE_FRAMES = (10, 60)
 KEYWORD_PIECE_LEAD = 4
+# --keyword-data: the share of spliced pieces cut from the keyword corpus (`corpus keywords`), the rest
+# from the training clips (measured with a probe of the spotter alone: 0.5 named 85 % of the test
+# split's lexicon words from their first 8 frames, against 74 % without it; docs/RESULTS.md)
+KEYWORD_DATA_SHARE = 0.5
 FAR_VIEW_FROM = 10   # batches drawn with a lookahead above this read the cache's far word view (lookahead 20)
 WEIGHT_DECAY = 1e-2
 BETAS = (0.9, 0.999)
@@ -289,19 +293,23 @@ def piece_onsets(keyword: np.ndarray, modes: np.ndarray) -> np.ndarray:
     return np.unique(np.concatenate([[0], word, speech])).astype(np.int64)
 
 
-def splice_pieces(sources: list, seq_frames: int, rng: np.random.Generator, augment_piece=None):
+def splice_pieces(sources: list, seq_frames: int, rng: np.random.Generator, augment_piece=None,
+                  extra: list = (), extra_share: float = 0.0):
     """--keyword-splice: one spotter training sequence of seq_frames frames made of pieces of random
     clips, each starting just before a word onset, so that the spotter hears each word after some
     other clip's context and cannot name the class from the sentence it was recorded in (trained on
     whole sentences it learns them: 97 % on training sentences, 58 % on new ones).
 
     sources: (speech (T, D) raw, keyword (T,) labels, onsets from piece_onsets) per clip;
-    augment_piece(piece) -> piece, optional, is applied to each piece (a room, a device per piece).
+    augment_piece(piece) -> piece, optional, is applied to each piece (a room, a device per piece);
+    extra: more sources of the same form (--keyword-data), each piece drawn from them with probability
+    extra_share (no draw is made without them, so the sequence is then as before).
     Returns (speech (seq_frames, D) raw, keyword (seq_frames,)): the pieces back to back."""
     lo, hi = KEYWORD_PIECE_FRAMES
     parts, labels, n = [], [], 0
     while n < seq_frames:
-        speech, keyword, onsets = sources[int(rng.integers(len(sources)))]
+        pool = extra if len(extra) and rng.random() < extra_share else sources
+        speech, keyword, onsets = pool[int(rng.integers(len(pool)))]
         start = max(0, int(rng.choice(onsets)) - int(rng.integers(0, KEYWORD_PIECE_LEAD)))
         piece = speech[start:start + int(rng.integers(lo, hi))]
         if not len(piece):
@@ -313,8 +321,38 @@ def splice_pieces(sources: list, seq_frames: int, rng: np.random.Generator, augm
             np.concatenate(labels)[:seq_frames].astype(np.int64))
 
 
+def keyword_data_sources(dataset, speech_mean: np.ndarray, mel_dim: int) -> list:
+    """--keyword-data: the clips of a keyword corpus (`bodyformer corpus keywords`: wav/ + tsv/) as
+    splice sources (speech (T, D) raw, keyword (T,), onsets): the log-mel in the mel columns, the
+    other columns at the training mean (the spotter reads only the mel), labels as `prepare` makes them
+    (prepare.keyword_frames), pieces starting at frame 0 and at each lexicon word."""
+    from bodyformer.model.data.prepare import keyword_frames
+    from bodyformer.model.speech.audio import read_wav
+    from bodyformer.model.speech.mel import log_mel
+    from bodyformer.model.speech.transcripts import read_transcript
+
+    wavs = sorted((Path(dataset) / "wav").glob("*.wav"))
+    if not wavs:
+        raise UserError(f"--keyword-data {dataset} has no wav/*.wav; make it with `bodyformer corpus keywords`.")
+    sources = []
+    for wav in wavs:
+        tsv = wav.parent.parent / "tsv" / f"{wav.stem}.tsv"
+        if not tsv.is_file():
+            raise UserError(f"--keyword-data: {wav.name} has no transcript {tsv}.")
+        audio, sr = read_wav(wav)
+        if sr != 16000:
+            raise UserError(f"--keyword-data: {wav} is {sr} Hz; the keyword corpus is 16 kHz.")
+        mel = log_mel(audio)
+        speech = np.tile(np.asarray(speech_mean, np.float32), (len(mel), 1))
+        speech[:, :mel_dim] = mel
+        keyword, _ = keyword_frames(read_transcript(tsv), len(mel))
+        sources.append((speech, keyword, piece_onsets(keyword, np.zeros(len(mel), np.int64))))
+    return sources
+
+
 def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, augment: float = 0.0,
-                  word_sigma: float = 0.0, word_dropout: float = 0.0, keyword_splice: float = 0.0):
+                  word_sigma: float = 0.0, word_dropout: float = 0.0, keyword_splice: float = 0.0,
+                  keyword_extra: list = ()):
     import torch
 
     class Crops(torch.utils.data.Dataset):
@@ -412,7 +450,8 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
                     donor = self.splice_sources[int(srng.integers(len(self.splice_sources)))][0]
                     return _augment_mel(piece, 27, srng, donor[:, :27])
                 return piece
-            raw, keyword = splice_pieces(self.splice_sources, seq_frames, srng, augment_piece)
+            raw, keyword = splice_pieces(self.splice_sources, seq_frames, srng, augment_piece,
+                                         keyword_extra, KEYWORD_DATA_SHARE)
             return (raw - data.speech_mean) / data.speech_std, keyword
 
     return Crops()
@@ -593,6 +632,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "from pieces of random clips (each word heard after another clip's context, so "
                              "the spotter learns words, not training sentences) + (1 - P) x its loss on the "
                              "crops; default 0 (crops only)")
+    parser.add_argument("--keyword-data", default=None, metavar="DIR",
+                        help="with --keyword-splice: cut a share of the spliced pieces (train.KEYWORD_DATA_SHARE) "
+                             "from this keyword corpus (`bodyformer corpus keywords`: every lexicon word in the "
+                             "training voices), so the spotter hears words the training sentences lack")
     parser.add_argument("--keyword-reset", action="store_true",
                         help="with --init and --keyword-weight: draw the keyword spotter's weights afresh "
                              "(its way into the model kept), e.g. to retrain one that learned its training "
@@ -679,6 +722,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--keyword-splice is a share of the spotter's loss: give a value from 0 to 1.")
     if float(getattr(args, "keyword_splice", 0.0)) > 0 and not float(getattr(args, "keyword_weight", 0.0)) > 0:
         raise UserError("--keyword-splice trains the keyword spotter: give --keyword-weight too.")
+    if getattr(args, "keyword_data", None) and not float(getattr(args, "keyword_splice", 0.0)) > 0:
+        raise UserError("--keyword-data gives pieces to --keyword-splice: give --keyword-splice too.")
     if getattr(args, "keyword_reset", False) and not float(getattr(args, "keyword_weight", 0.0)) > 0:
         raise UserError("--keyword-reset starts the keyword spotter afresh: give --keyword-weight too.")
     for flag in ("magnitude_weight", "envelope_weight", "kl_scale", "keyword_weight"):
@@ -819,6 +864,7 @@ def _trained_info(args, progress, device, seconds, speech_view: str = "live") ->
             "word_dropout": float(getattr(args, "word_dropout", 0.0)),
             "keyword_splice": float(getattr(args, "keyword_splice", 0.0)),
             "keyword_reset": bool(getattr(args, "keyword_reset", False)),
+            "keyword_data": getattr(args, "keyword_data", None),
             "motion_dropout": float(getattr(args, "motion_dropout", DROPOUT_END)),
             "magnitude_weight": float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
             "envelope_weight": float(getattr(args, "envelope_weight", 0.0)),
@@ -839,9 +885,12 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
         what = {"pretrain-speech": "speech", "pretrain-motion": "motion",
                 "crossmodal": "both speech and motion"}[stage]
         raise UserError(f"{args.data} has no training clips with {what} for stage {stage}.")
+    splice = float(getattr(args, "keyword_splice", 0.0)) if stage == "crossmodal" else 0.0
+    extra = keyword_data_sources(args.keyword_data, data.speech_mean, cfg.mel_dim) \
+        if splice > 0 and getattr(args, "keyword_data", None) else []
     dataset = _crop_dataset(data, clips, args.seq_frames, args.seed, float(getattr(args, "augment", 0.0)),
                             float(getattr(args, "word_noise", 0.0)), float(getattr(args, "word_dropout", 0.0)),
-                            float(getattr(args, "keyword_splice", 0.0)) if stage == "crossmodal" else 0.0)
+                            splice, extra)
     if dist_info.world > 1:
         sampler = torch.utils.data.distributed.DistributedSampler(dataset, seed=args.seed)
     else:

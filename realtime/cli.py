@@ -32,6 +32,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
              "bodyformer.model.evaluate"),
     "corpus build": ("build a paired speech + motion corpus from mocap and synthetic speech",
                      "bodyformer.model.corpus.build"),
+    "corpus keywords": ("speak every lexicon word in a corpus's training voices, for the keyword spotter",
+                        "bodyformer.model.corpus.keywords"),
     "motion convert": ("resample and rewrite a BVH file",
                        "bodyformer.model.motion.convert"),
     "bench": ("measure latency, compute, ASR, load or soak (JSON to stdout)",

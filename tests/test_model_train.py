@@ -434,6 +434,30 @@ def test_splice_pieces_cut_real_clip_pieces_that_keep_their_labels_and_are_seede
         np.testing.assert_array_equal(labels[a:b], keyword[start:start + b - a])
 
 
+def test_splice_pieces_draw_the_extra_share_from_the_keyword_data():
+    """--keyword-data: with extra sources each piece comes from them with probability extra_share (all at
+    1, none at 0), and without extra sources the sequence is the one splice_pieces gave before."""
+    def sources(tag, n=3, T=120):
+        out = []
+        for c in range(n):
+            speech = np.full((T, 2), tag, np.float32)
+            speech[:, 1] = np.arange(T)
+            keyword = np.full(T, tag, np.int64)
+            out.append((speech, keyword, np.arange(0, T, 10)))
+        return out
+    corpus, extra = sources(1), sources(2)
+    _, only_extra = train_mod.splice_pieces(corpus, 300, np.random.default_rng(3), extra=extra, extra_share=1.0)
+    _, only_corpus = train_mod.splice_pieces(corpus, 300, np.random.default_rng(3), extra=extra, extra_share=0.0)
+    assert set(only_extra.tolist()) == {2} and set(only_corpus.tolist()) == {1}
+    seq, mixed = train_mod.splice_pieces(corpus, 3000, np.random.default_rng(3), extra=extra, extra_share=0.5)
+    starts = [0] + [t for t in range(1, 3000) if seq[t, 1] != seq[t - 1, 1] + 1 or seq[t, 0] != seq[t - 1, 0]]
+    share = np.mean([seq[t, 0] == 2 for t in starts])
+    assert 0.35 < share < 0.65                                       # ~half the pieces, drawn per piece
+    before, _ = train_mod.splice_pieces(corpus, 150, np.random.default_rng(9))
+    after, _ = train_mod.splice_pieces(corpus, 150, np.random.default_rng(9), extra=[], extra_share=0.5)
+    np.testing.assert_array_equal(before, after)
+
+
 def test_keyword_splice_trains_the_spotter_on_spliced_sequences(tiny_config, tmp_path):
     """--keyword-splice: the crops carry spliced spotter sequences and the run logs their loss, which falls;
     without --keyword-weight, or outside 0..1, it is a one-line error."""
@@ -467,7 +491,8 @@ def test_keyword_splice_trains_the_spotter_on_spliced_sequences(tiny_config, tmp
     assert torch.allclose(trained.model.keyword_in.weight, after.model.keyword_in.weight, atol=1e-6)
     for bad, match in ((dict(keyword_splice=0.5), "keyword-weight"),
                        (dict(keyword_weight=1.0, keyword_splice=2.0), "keyword-splice"),
-                       (dict(keyword_reset=True), "keyword-weight")):
+                       (dict(keyword_reset=True), "keyword-weight"),
+                       (dict(keyword_weight=1.0, keyword_data=str(tmp_path)), "keyword-splice")):
         with pytest.raises(UserError, match=match):
             train_mod.run(make_args(cache, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
                                     batch_size=4, seq_frames=32, device="cpu", **bad))
