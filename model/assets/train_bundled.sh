@@ -23,6 +23,8 @@ STEPS_WITHIN3=${STEPS_WITHIN3:-1500}
 STEPS_KEYWORD=${STEPS_KEYWORD:-2500}
 STEPS_KEYWORD2=${STEPS_KEYWORD2:-2000}
 STEPS_KEYWORD3=${STEPS_KEYWORD3:-2000}
+STEPS_KEYWORD4=${STEPS_KEYWORD4:-2000}
+STEPS_KEYWORD5=${STEPS_KEYWORD5:-2000}
 TRAIN_ARGS=${TRAIN_ARGS:---batch-size 16 --seq-frames 120 --save-every 100 --augment 0.5}
 CORPUS=corpus/bandai-voices
 CACHE=cache/bandai-voices
@@ -81,5 +83,14 @@ $BF train --data $CACHE --out runs/live-keyword2 --init runs/live-keyword/model.
 $BF train --data $CACHE --out runs/live-keyword3 --init runs/live-keyword2/model.pt \
   --stage crossmodal --steps "$STEPS_KEYWORD3" $TRAIN_ARGS --lr 3e-4 --warmup 50 --motion-dropout 1 --envelope-weight 0 \
   --lexicon-weight 10 --joint-space within --keyword-weight 10 --word-dropout 0.5 --keyword-splice 1
-cp runs/live-keyword3/model.pt model/assets/bodyformer-live.pt
+# ... and half the spliced pieces from the keyword corpus: every lexicon word in the training voices
+KEYWORDS=corpus/bandai-keywords
+[ -f $KEYWORDS/manifest.json ] || $BF corpus keywords --corpus $CORPUS --out $KEYWORDS --clips 400 --seed 1
+$BF train --data $CACHE --out runs/live-keyword4 --init runs/live-keyword3/model.pt \
+  --stage crossmodal --steps "$STEPS_KEYWORD4" $TRAIN_ARGS --lr 3e-4 --warmup 50 --motion-dropout 1 --envelope-weight 0 \
+  --lexicon-weight 10 --joint-space within --keyword-weight 10 --word-dropout 0.5 --keyword-splice 1 --keyword-data $KEYWORDS
+$BF train --data $CACHE --out runs/live-keyword5 --init runs/live-keyword4/model.pt \
+  --stage crossmodal --steps "$STEPS_KEYWORD5" $TRAIN_ARGS --lr 3e-4 --warmup 50 --motion-dropout 1 --envelope-weight 0 \
+  --lexicon-weight 10 --joint-space within --keyword-weight 10 --word-dropout 0.5 --keyword-splice 1 --keyword-data $KEYWORDS
+cp runs/live-keyword5/model.pt model/assets/bodyformer-live.pt
 echo "bundled checkpoint: model/assets/bodyformer-live.pt"
