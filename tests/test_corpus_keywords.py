@@ -16,19 +16,10 @@ from bodyformer.model.corpus.lexicon import load_lexicon
 from bodyformer.model.speech.transcripts import read_transcript
 from bodyformer.realtime.cli import main
 
-
-def _espeak_missing() -> str | None:
-    from bodyformer.model.corpus.tts import check_espeak
-    from bodyformer.model.errors import UserError
-
-    try:
-        check_espeak()
-    except UserError as e:
-        return str(e)
-    return None
+from engines import espeak_missing
 
 
-needs_espeak = pytest.mark.skipif(_espeak_missing() is not None, reason=f"espeak-ng is missing: {_espeak_missing()}")
+needs_espeak = pytest.mark.skipif(espeak_missing() is not None, reason=f"espeak-ng is missing: {espeak_missing()}")
 
 
 def _corpus_manifest(folder: Path, seed: int = 1) -> Path:

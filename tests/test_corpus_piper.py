@@ -7,33 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from engines import espeak_missing, piper_missing
+
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 MOCAP = SHARED / "data" / "bandai-namco"
 
 
-def _piper_missing() -> str | None:
-    from bodyformer.model.corpus.tts import check_piper
-    from bodyformer.model.errors import UserError
-
-    try:
-        check_piper()
-    except UserError as e:
-        return str(e)
-    return None
-
-
-def _espeak_missing() -> str | None:
-    from bodyformer.model.corpus.tts import check_espeak
-    from bodyformer.model.errors import UserError
-
-    try:
-        check_espeak()
-    except UserError as e:
-        return str(e)
-    return None
-
-
-needs_piper = pytest.mark.skipif(_piper_missing() is not None, reason=f"Piper is missing: {_piper_missing()}")
+needs_piper = pytest.mark.skipif(piper_missing() is not None, reason=f"Piper is missing: {piper_missing()}")
 
 
 @needs_piper
@@ -81,7 +61,7 @@ def test_engine_choice_is_per_clip_and_keeps_the_test_split():
 
 
 @needs_piper
-@pytest.mark.skipif(_espeak_missing() is not None, reason=f"espeak-ng is missing: {_espeak_missing()}")
+@pytest.mark.skipif(espeak_missing() is not None, reason=f"espeak-ng is missing: {espeak_missing()}")
 @pytest.mark.skipif(not MOCAP.is_dir(), reason="../shared/data/bandai-namco (the mocap) is not beside the checkout")
 def test_a_tiny_corpus_builds_with_both_engines(tmp_path):
     from bodyformer.model.corpus.build import clip_engine, clip_splits

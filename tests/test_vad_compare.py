@@ -6,23 +6,14 @@ import pytest
 
 from bodyformer.model.speech import vad_compare as V
 
-
-def _espeak_missing() -> str | None:
-    from bodyformer.model.corpus.tts import check_espeak
-    from bodyformer.model.errors import UserError
-
-    try:
-        check_espeak()
-    except UserError as e:
-        return str(e)
-    return None
+from engines import espeak_missing
 
 
 @pytest.fixture(scope="module")
 def clip():
     """About 20 s: sentences from two voices with short and long pauses, and their word times."""
-    if _espeak_missing():
-        pytest.skip(_espeak_missing())
+    if espeak_missing():
+        pytest.skip(espeak_missing())
     from bodyformer.model.corpus.tts import SpeechRequest, speak_clip
     from bodyformer.model.speech.transcripts import Word
 
