@@ -321,13 +321,14 @@ def splice_pieces(sources: list, seq_frames: int, rng: np.random.Generator, augm
             np.concatenate(labels)[:seq_frames].astype(np.int64))
 
 
-def keyword_data_sources(dataset, speech_mean: np.ndarray, mel_dim: int) -> list:
+def keyword_data_sources(dataset, speech_mean: np.ndarray, mel_dim: int, classes: list) -> list:
     """--keyword-data: the clips of a keyword corpus (`bodyformer corpus keywords`: wav/ + tsv/) as
     splice sources (speech (T, D) raw, keyword (T,), onsets): the log-mel in the mel columns, the
     other columns at the training mean (the spotter reads only the mel), labels as `prepare` makes them
-    (prepare.keyword_frames), pieces starting at frame 0 and at each lexicon word."""
+    (prepare.keyword_frames; `classes`, the cache's keyword_classes, must be the lexicon's), pieces
+    starting at frame 0 and at each lexicon word."""
     from bodyformer.model.data.prepare import keyword_frames
-    from bodyformer.model.speech.audio import read_wav
+    from bodyformer.model.speech.audio import SAMPLE_RATE_HZ, read_wav
     from bodyformer.model.speech.mel import log_mel
     from bodyformer.model.speech.transcripts import read_transcript
 
@@ -340,12 +341,15 @@ def keyword_data_sources(dataset, speech_mean: np.ndarray, mel_dim: int) -> list
         if not tsv.is_file():
             raise UserError(f"--keyword-data: {wav.name} has no transcript {tsv}.")
         audio, sr = read_wav(wav)
-        if sr != 16000:
-            raise UserError(f"--keyword-data: {wav} is {sr} Hz; the keyword corpus is 16 kHz.")
+        if sr != SAMPLE_RATE_HZ:
+            raise UserError(f"--keyword-data: {wav} is {sr} Hz; the keyword corpus is {SAMPLE_RATE_HZ} Hz.")
         mel = log_mel(audio)
         speech = np.tile(np.asarray(speech_mean, np.float32), (len(mel), 1))
         speech[:, :mel_dim] = mel
-        keyword, _ = keyword_frames(read_transcript(tsv), len(mel))
+        keyword, lexicon_classes = keyword_frames(read_transcript(tsv), len(mel))
+        if list(classes) != list(lexicon_classes):
+            raise UserError(f"--keyword-data labels the lexicon's classes ({', '.join(lexicon_classes)}) but the "
+                            f"cache's are {', '.join(classes) or 'none'}; prepare the cache with today's lexicon.")
         sources.append((speech, keyword, piece_onsets(keyword, np.zeros(len(mel), np.int64))))
     return sources
 
@@ -886,7 +890,7 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
                 "crossmodal": "both speech and motion"}[stage]
         raise UserError(f"{args.data} has no training clips with {what} for stage {stage}.")
     splice = float(getattr(args, "keyword_splice", 0.0)) if stage == "crossmodal" else 0.0
-    extra = keyword_data_sources(args.keyword_data, data.speech_mean, cfg.mel_dim) \
+    extra = keyword_data_sources(args.keyword_data, data.speech_mean, cfg.mel_dim, data.keyword_classes) \
         if splice > 0 and getattr(args, "keyword_data", None) else []
     dataset = _crop_dataset(data, clips, args.seq_frames, args.seed, float(getattr(args, "augment", 0.0)),
                             float(getattr(args, "word_noise", 0.0)), float(getattr(args, "word_dropout", 0.0)),

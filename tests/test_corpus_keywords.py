@@ -83,7 +83,7 @@ def test_keyword_data_sources_label_the_lexicon_words_on_their_frames(tmp_path):
     out = tmp_path / "kw"
     assert main(["corpus", "keywords", "--corpus", str(corpus), "--out", str(out), "--clips", "2"]) == 0
     mean = np.linspace(-1.0, 1.0, 59).astype(np.float32)
-    sources = train_mod.keyword_data_sources(out, mean, 27)
+    sources = train_mod.keyword_data_sources(out, mean, 27, load_lexicon().classes)
     assert len(sources) == 2
     lexicon = load_lexicon()
     for (speech, keyword, onsets), name in zip(sources, ("kw_0000", "kw_0001")):
@@ -111,4 +111,4 @@ def test_keyword_corpus_bad_input_is_a_one_line_error(tmp_path, capsys):
     from bodyformer.model import train as train_mod
     from bodyformer.model.errors import UserError
     with pytest.raises(UserError, match="corpus keywords"):
-        train_mod.keyword_data_sources(tmp_path, np.zeros(59, np.float32), 27)
+        train_mod.keyword_data_sources(tmp_path, np.zeros(59, np.float32), 27, load_lexicon().classes)

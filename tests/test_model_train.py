@@ -12,6 +12,8 @@ from bodyformer.model.errors import UserError
 from bodyformer.model import train as train_mod
 from bodyformer.model.train import TrainingData
 
+from engines import espeak_missing
+
 torch.set_num_threads(1)
 
 POSE_DIM = 3 + 6 * 2       # root + two joints: small and fast
@@ -456,6 +458,49 @@ def test_splice_pieces_draw_the_extra_share_from_the_keyword_data():
     before, _ = train_mod.splice_pieces(corpus, 150, np.random.default_rng(9))
     after, _ = train_mod.splice_pieces(corpus, 150, np.random.default_rng(9), extra=[], extra_share=0.5)
     np.testing.assert_array_equal(before, after)
+
+
+@pytest.mark.skipif(espeak_missing() is not None, reason=f"espeak-ng is missing: {espeak_missing()}")
+def test_keyword_data_gives_spliced_pieces_from_the_keyword_corpus(tiny_config, tmp_path):
+    """--keyword-data: a run reads a real keyword corpus (`corpus keywords`) into the spliced sequences
+    (labels of classes the cache's clips never have appear only through it) and records it; a cache
+    whose keyword classes are not the lexicon's is a one-line error."""
+    from bodyformer.model.corpus import texts
+    from bodyformer.model.corpus.build import voice_splits
+    from bodyformer.model.corpus.lexicon import load_lexicon
+    from bodyformer.realtime.cli import main
+
+    corpus = tmp_path / "corpus"
+    corpus.mkdir()
+    (corpus / "manifest.json").write_text(json.dumps({
+        "format": "bodyformer-corpus", "seed": 1, "voices": voice_splits(1),
+        "text": {s: {"short": t.short, "clauses": t.clauses} for s, t in texts.split_texts(1).items()}}))
+    kw = tmp_path / "kw"
+    assert main(["corpus", "keywords", "--corpus", str(corpus), "--out", str(kw), "--clips", "2"]) == 0
+    data = synthetic_data(n_clips=3)
+    for c in data.clips:                                  # the cache's clips name classes 1 and 2 only
+        mel = c["speech"][:, :27]
+        c["keyword"] = np.where(mel[:, 1] > np.quantile(mel[:, 1], 0.7), 1 + (mel[:, 0] > np.median(mel[:, 0])), 0)
+    data.keyword_classes = load_lexicon().classes
+    extra = train_mod.keyword_data_sources(kw, data.speech_mean, 27, data.keyword_classes)
+    crops = train_mod._crop_dataset(data, data.clips, 64, seed=1, keyword_splice=1.0, keyword_extra=extra)
+    labels = np.concatenate([crops[i]["splice_keyword"] for i in range(len(crops))])
+    assert (labels > 2).any()
+    cache = tmp_path / "cache"
+    data.save(cache)
+    run = tmp_path / "run"
+    assert train_mod.run(make_args(cache, run, config=tiny_config, stage="crossmodal", steps=3, batch_size=2,
+                                   seq_frames=32, device="cpu", motion_dropout=1.0, keyword_weight=5.0,
+                                   keyword_splice=1.0, keyword_data=str(kw), log_every=1)) == 0
+    assert np.isfinite(read_metrics(run)[-1]["lk_splice"])
+    assert load_checkpoint(run / "model.pt").trained["keyword_data"] == str(kw)
+    data.keyword_classes = ["bow", "wave"]
+    other = tmp_path / "other"
+    data.save(other)
+    with pytest.raises(UserError, match="lexicon"):
+        train_mod.run(make_args(other, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
+                                batch_size=2, seq_frames=32, device="cpu", motion_dropout=1.0, keyword_weight=5.0,
+                                keyword_splice=1.0, keyword_data=str(kw)))
 
 
 def test_keyword_splice_trains_the_spotter_on_spliced_sequences(tiny_config, tmp_path):

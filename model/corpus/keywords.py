@@ -33,8 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.speech.audio import SAMPLE_RATE_HZ
 
-SAMPLE_RATE_HZ = 16000
 CARRIERS_PER_CLIP = 8
 FORMAT = "bodyformer-keyword-corpus"
 _WORD = re.compile(r"[A-Za-z']+")
