@@ -29,10 +29,14 @@ BIN = Path(sys.executable).parent / "bodyformer"
 
 def start_pulse_again(pa) -> None:
     """The same virtual microphone as conftest_pulse's fixture, started again in its runtime dir."""
-    subprocess.run(["pulseaudio", "--daemonize=yes", "--exit-idle-time=-1", "-n",
-                    "--load=module-native-protocol-unix", "--load=module-null-sink sink_name=vsink",
-                    "--load=module-remap-source source_name=vmic master=vsink.monitor"],
-                   env=pa.env, capture_output=True, text=True, timeout=30)
+    for _ in range(20):                 # a daemon still exiting makes --daemonize fail: try again
+        started = subprocess.run(["pulseaudio", "--daemonize=yes", "--exit-idle-time=-1", "-n",
+                                  "--load=module-native-protocol-unix", "--load=module-null-sink sink_name=vsink",
+                                  "--load=module-remap-source source_name=vmic master=vsink.monitor"],
+                                 env=pa.env, capture_output=True, text=True, timeout=30)
+        if started.returncode == 0:
+            break
+        time.sleep(0.25)
     for _ in range(100):
         if subprocess.run(["pactl", "info"], env=pa.env, capture_output=True, timeout=10).returncode == 0:
             break
@@ -42,7 +46,12 @@ def start_pulse_again(pa) -> None:
 
 
 def kill_pulse(pa) -> None:
+    """Stop the daemon and wait (bounded) until it is gone, so a restart does not meet the old one."""
     subprocess.run(["pulseaudio", "--kill"], env=pa.env, capture_output=True, timeout=30)
+    for _ in range(100):
+        if subprocess.run(["pulseaudio", "--check"], env=pa.env, capture_output=True, timeout=10).returncode != 0:
+            return
+        time.sleep(0.1)
 
 
 class StderrLines:
