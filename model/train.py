@@ -332,9 +332,15 @@ def keyword_data_sources(dataset, speech_mean: np.ndarray, mel_dim: int, classes
     from bodyformer.model.speech.mel import log_mel
     from bodyformer.model.speech.transcripts import read_transcript
 
+    from bodyformer.model.corpus.lexicon import load_lexicon
+
     wavs = sorted((Path(dataset) / "wav").glob("*.wav"))
     if not wavs:
         raise UserError(f"--keyword-data {dataset} has no wav/*.wav; make it with `bodyformer corpus keywords`.")
+    lexicon_classes = load_lexicon().classes           # what keyword_frames numbers from 1
+    if list(classes) != list(lexicon_classes):
+        raise UserError(f"--keyword-data labels the lexicon's classes ({', '.join(lexicon_classes)}) but the "
+                        f"cache's are {', '.join(classes) or 'none'}; prepare the cache with today's lexicon.")
     sources = []
     for wav in wavs:
         tsv = wav.parent.parent / "tsv" / f"{wav.stem}.tsv"
@@ -346,10 +352,7 @@ def keyword_data_sources(dataset, speech_mean: np.ndarray, mel_dim: int, classes
         mel = log_mel(audio)
         speech = np.tile(np.asarray(speech_mean, np.float32), (len(mel), 1))
         speech[:, :mel_dim] = mel
-        keyword, lexicon_classes = keyword_frames(read_transcript(tsv), len(mel))
-        if list(classes) != list(lexicon_classes):
-            raise UserError(f"--keyword-data labels the lexicon's classes ({', '.join(lexicon_classes)}) but the "
-                            f"cache's are {', '.join(classes) or 'none'}; prepare the cache with today's lexicon.")
+        keyword, _ = keyword_frames(read_transcript(tsv), len(mel))
         sources.append((speech, keyword, piece_onsets(keyword, np.zeros(len(mel), np.int64))))
     return sources
 

@@ -101,3 +101,19 @@ def make_tiny_dataset(root: Path, n_clips: int = 3, duration_s: float = 8.0) -> 
     for i in range(n_clips):
         make_clip(root, f"clip{i:02d}", seed=i, duration_s=duration_s)
     return root
+
+
+def write_corpus_manifest(folder: Path, seed: int = 1) -> Path:
+    """A corpus folder with only the manifest fields `corpus keywords` reads (training voices and
+    text per split), as `corpus build` writes them for `seed`; no clips."""
+    import json
+
+    from bodyformer.model.corpus import texts
+    from bodyformer.model.corpus.build import voice_splits
+
+    folder.mkdir(parents=True, exist_ok=True)
+    text = {s: {"short": t.short, "clauses": t.clauses} for s, t in texts.split_texts(seed).items()}
+    manifest = {"format": "bodyformer-corpus", "version": 2, "seed": seed, "voices": voice_splits(seed),
+                "text": text, "clips": []}
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    return folder

@@ -16,20 +16,11 @@ from bodyformer.model.corpus.lexicon import load_lexicon
 from bodyformer.model.speech.transcripts import read_transcript
 from bodyformer.realtime.cli import main
 
+from datasets import write_corpus_manifest
 from engines import espeak_missing
 
 
 needs_espeak = pytest.mark.skipif(espeak_missing() is not None, reason=f"espeak-ng is missing: {espeak_missing()}")
-
-
-def _corpus_manifest(folder: Path, seed: int = 1) -> Path:
-    """The manifest fields `corpus keywords` reads, as `corpus build` writes them for `seed`."""
-    folder.mkdir(parents=True, exist_ok=True)
-    text = {s: {"short": t.short, "clauses": t.clauses} for s, t in texts.split_texts(seed).items()}
-    manifest = {"format": "bodyformer-corpus", "version": 2, "seed": seed, "voices": voice_splits(seed),
-                "text": text, "clips": []}
-    (folder / "manifest.json").write_text(json.dumps(manifest))
-    return folder
 
 
 def _words(text: str) -> set[str]:
@@ -38,7 +29,7 @@ def _words(text: str) -> set[str]:
 
 @needs_espeak
 def test_keyword_corpus_speaks_lexicon_words_in_training_voices_and_words_only(tmp_path):
-    corpus = _corpus_manifest(tmp_path / "corpus")
+    corpus = write_corpus_manifest(tmp_path / "corpus")
     out = tmp_path / "kw"
     assert main(["corpus", "keywords", "--corpus", str(corpus), "--out", str(out), "--clips", "3", "--seed", "4"]) == 0
     manifest = json.loads((out / "manifest.json").read_text())
@@ -79,7 +70,7 @@ def test_keyword_data_sources_label_the_lexicon_words_on_their_frames(tmp_path):
     from bodyformer.model.speech.mel import log_mel
     from bodyformer.model.speech.words import word_frame_span
 
-    corpus = _corpus_manifest(tmp_path / "corpus")
+    corpus = write_corpus_manifest(tmp_path / "corpus")
     out = tmp_path / "kw"
     assert main(["corpus", "keywords", "--corpus", str(corpus), "--out", str(out), "--clips", "2"]) == 0
     mean = np.linspace(-1.0, 1.0, 59).astype(np.float32)

@@ -12,6 +12,7 @@ from bodyformer.model.errors import UserError
 from bodyformer.model import train as train_mod
 from bodyformer.model.train import TrainingData
 
+from datasets import write_corpus_manifest
 from engines import espeak_missing
 
 torch.set_num_threads(1)
@@ -465,16 +466,10 @@ def test_keyword_data_gives_spliced_pieces_from_the_keyword_corpus(tiny_config, 
     """--keyword-data: a run reads a real keyword corpus (`corpus keywords`) into the spliced sequences
     (labels of classes the cache's clips never have appear only through it) and records it; a cache
     whose keyword classes are not the lexicon's is a one-line error."""
-    from bodyformer.model.corpus import texts
-    from bodyformer.model.corpus.build import voice_splits
     from bodyformer.model.corpus.lexicon import load_lexicon
     from bodyformer.realtime.cli import main
 
-    corpus = tmp_path / "corpus"
-    corpus.mkdir()
-    (corpus / "manifest.json").write_text(json.dumps({
-        "format": "bodyformer-corpus", "seed": 1, "voices": voice_splits(1),
-        "text": {s: {"short": t.short, "clauses": t.clauses} for s, t in texts.split_texts(1).items()}}))
+    corpus = write_corpus_manifest(tmp_path / "corpus")
     kw = tmp_path / "kw"
     assert main(["corpus", "keywords", "--corpus", str(corpus), "--out", str(kw), "--clips", "2"]) == 0
     data = synthetic_data(n_clips=3)
