@@ -468,9 +468,10 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
 
 def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
                       weight_envelope: float = 0.0, joint_dim_weights=None, weight_lexicon: float = 0.0,
-                      weight_keyword: float = 0.0, keyword_splice: float = 0.0):
+                      weight_keyword: float = 0.0, keyword_splice: float = 0.0,
+                      weight_exemplar: float = 0.0, exemplar_bank=None):
     import torch
-    from bodyformer.model import losses
+    from bodyformer.model import exemplars, losses
     from bodyformer.model.bodyformer import Frames
     from bodyformer.model.streaming import sequence_masks
 
@@ -480,6 +481,10 @@ def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
             self.model = model
             self.register_buffer("joint_w", None if joint_dim_weights is None
                                  else torch.as_tensor(joint_dim_weights, dtype=torch.float32))
+            self.bank = exemplar_bank
+            if exemplar_bank is not None:
+                self.register_buffer("bank_vectors", exemplar_bank.vectors)
+                self.register_buffer("bank_classes", exemplar_bank.classes)
 
         def forward(self, batch, stage: str, lookahead: int, offsets, gen, p_drop: float, kl_w: float):
             m, cfg = self.model, self.model.cfg
@@ -533,6 +538,13 @@ def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
                 spoken = valid & (batch["keyword"] > 0)     # lexicon frames named right, "none" excluded
                 hit = (logits[..., 1:].argmax(-1) + 1 == batch["keyword"]) & spoken
                 parts.update(lk=lk.detach(), kw_acc=hit.sum() / spoken.sum().clamp_min(1))
+            if weight_exemplar and self.bank is not None:
+                bank = exemplars.ExemplarBank(self.bank_vectors, self.bank_classes, self.bank.tau, self.bank.half)
+                scale = torch.ones(cfg.pose_dim, device=dev) if self.joint_w is None else self.joint_w.sqrt()
+                lx, acc_x, n_x = exemplars.exemplar_loss(out["pose"], batch["keyword"], valid, bank, scale)
+                if n_x:
+                    loss = loss + weight_exemplar * lx
+                    parts.update(lx=lx.detach(), lx_acc=acc_x)
             return {"loss": loss, **parts}
 
     return StepModule()
@@ -647,6 +659,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --init and --keyword-weight: draw the keyword spotter's weights afresh "
                              "(its way into the model kept), e.g. to retrain one that learned its training "
                              "sentences with --keyword-splice")
+    parser.add_argument("--exemplar-weight", type=float, default=0.0, metavar="W",
+                        help="cross-modal stage: add W x a soft nearest-neighbour classification of the motion "
+                             "around each lexicon word's onset against the training split's real gestures "
+                             "(model/exemplars.py), so the model makes one gesture of the word's class and not "
+                             "the average of several; default 0")
     parser.add_argument("--joint-space", choices=("normalised", "raw", "within"), default="normalised",
                         help="cross-modal joint loss on z-scored poses (the default; every pose dimension "
                              "weighs the same), in the raw pose space (dimensions weighted by their "
@@ -733,7 +750,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--keyword-data gives pieces to --keyword-splice: give --keyword-splice too.")
     if getattr(args, "keyword_reset", False) and not float(getattr(args, "keyword_weight", 0.0)) > 0:
         raise UserError("--keyword-reset starts the keyword spotter afresh: give --keyword-weight too.")
-    for flag in ("magnitude_weight", "envelope_weight", "kl_scale", "keyword_weight"):
+    for flag in ("magnitude_weight", "envelope_weight", "kl_scale", "keyword_weight", "exemplar_weight"):
         if float(getattr(args, flag, 0.0)) < 0:
             raise UserError(f"--{flag.replace('_', '-')} must be >= 0 (a negative weight rewards the error).")
     dist_info = _setup_distributed()
@@ -868,6 +885,7 @@ def _trained_info(args, progress, device, seconds, speech_view: str = "live") ->
             "word_noise": float(getattr(args, "word_noise", 0.0)),
             "lexicon_weight": float(getattr(args, "lexicon_weight", 0.0)),
             "keyword_weight": float(getattr(args, "keyword_weight", 0.0)),
+            "exemplar_weight": float(getattr(args, "exemplar_weight", 0.0)),
             "word_dropout": float(getattr(args, "word_dropout", 0.0)),
             "keyword_splice": float(getattr(args, "keyword_splice", 0.0)),
             "keyword_reset": bool(getattr(args, "keyword_reset", False)),
@@ -918,11 +936,27 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
     elif space == "within":
         joint_w = losses.within_clip_weights([c["pose"] for c in data.select(False, True)],
                                              data.pose_mean, data.pose_std)
+    weight_exemplar = float(getattr(args, "exemplar_weight", 0.0)) if stage == "crossmodal" else 0.0
+    bank = None
+    if weight_exemplar:
+        from bodyformer.model import exemplars
+        if any(c.get("keyword") is None for c in clips):
+            raise UserError(f"{args.data} has no keyword labels (clip{{i}}_keyword) to find lexicon words in; "
+                            "rebuild it with `bodyformer prepare`.")
+        try:
+            bank = exemplars.build_bank(clips, data.pose_mean, data.pose_std,
+                                        joint_w if joint_w is not None else np.ones(data.pose_dim, np.float32))
+        except ValueError as exc:
+            raise UserError(f"--exemplar-weight: {args.data}: {exc}.") from None
+        if dist_info.main:
+            print(f"bodyformer train: {len(bank.classes)} gesture exemplars of {len(bank.class_ids)} classes "
+                  f"(tau {bank.tau:.3g})", file=sys.stderr)
     step_module = _make_step_module(model, float(getattr(args, "magnitude_weight", PAPER_MAGNITUDE_WEIGHT)),
                                     float(getattr(args, "envelope_weight", 0.0)), joint_w,
                                     float(getattr(args, "lexicon_weight", 0.0)),
                                     float(getattr(args, "keyword_weight", 0.0)) if stage == "crossmodal" else 0.0,
-                                    float(getattr(args, "keyword_splice", 0.0)) if stage == "crossmodal" else 0.0)
+                                    float(getattr(args, "keyword_splice", 0.0)) if stage == "crossmodal" else 0.0,
+                                    weight_exemplar, bank)
     step_module.to(device)
     runner = step_module
     if dist_info.world > 1:

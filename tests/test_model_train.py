@@ -536,3 +536,31 @@ def test_keyword_splice_trains_the_spotter_on_spliced_sequences(tiny_config, tmp
         with pytest.raises(UserError, match=match):
             train_mod.run(make_args(cache, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
                                     batch_size=4, seq_frames=32, device="cpu", **bad))
+
+
+def test_exemplar_weight_adds_the_gesture_exemplar_loss_and_it_falls(tiny_config, tmp_path):
+    """--exemplar-weight: the soft nearest-neighbour class loss at lexicon onsets (model/exemplars.py)
+    is logged, falls in a short run, and is recorded; a cache without keyword labels is a one-line error."""
+    data = synthetic_data(n_clips=3, frames=160)
+    plain = tmp_path / "plain"
+    data.save(plain)
+    rng = np.random.default_rng(3)
+    for c in data.clips:                    # a gesture of its class (dim 3 or 4) at each labelled onset
+        c["keyword"] = np.zeros(len(c["modes"]), np.int64)
+        for k, t in enumerate(range(20, len(c["modes"]) - 20, 30)):
+            cls = 1 + (k + int(rng.integers(2))) % 2
+            c["keyword"][t:t + 3] = cls
+            c["pose"][t - 6:t + 7, 2 + cls] += 3.0 * np.hanning(13)
+    data.keyword_classes = ["bow", "wave"]
+    cache = tmp_path / "cache"
+    data.save(cache)
+    run = tmp_path / "run"
+    assert train_mod.run(make_args(cache, run, config=tiny_config, stage="crossmodal", steps=80, batch_size=4,
+                                   seq_frames=64, device="cpu", motion_dropout=1.0, lr=3e-3, warmup=5,
+                                   exemplar_weight=1.0, log_every=10)) == 0
+    rows = read_metrics(run)
+    assert "lx" in rows[0] and rows[-1]["lx"] < rows[0]["lx"]
+    assert load_checkpoint(run / "model.pt").trained["exemplar_weight"] == 1.0
+    with pytest.raises(UserError, match="keyword labels"):
+        train_mod.run(make_args(plain, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
+                                batch_size=4, seq_frames=32, device="cpu", exemplar_weight=1.0))
