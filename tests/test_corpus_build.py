@@ -133,6 +133,26 @@ def test_same_seed_same_bytes_other_seed_differs(corpora):
     assert not set(wav_a) & set(wav_c)
 
 
+def test_extra_training_clips_leave_the_other_clips_byte_for_byte(corpora, tmp_path):
+    """--extra-train-hours adds training clips after the base build's; every clip of the build without
+    them (so its test split) is the same file, and the extra clips speak training voices only."""
+    base = corpora["a"]
+    rc = main(["corpus", "build", "--mocap", str(MOCAP), "--out", str(tmp_path / "x"), "--seed", "5",
+               "--clips", "3", "--max-mocap", "24", "--clip-seconds", "12", "16", "--extra-train-hours", "0.008"])
+    assert rc == 0
+    more = tmp_path / "x"
+    man, man_base = _manifest(more), _manifest(base)
+    assert len(man["clips"]) == 5 and man["extra_train_clips"] == 2
+    assert man["clips"][:3] == man_base["clips"]
+    for c in man_base["clips"]:
+        for sub, ext in (("wav", "wav"), ("bvh", "bvh"), ("tsv", "tsv")):
+            assert (more / sub / f"{c['name']}.{ext}").read_bytes() == (base / sub / f"{c['name']}.{ext}").read_bytes()
+    extra = man["clips"][3:]
+    assert [c["name"] for c in extra] == ["train_0003", "train_0004"]
+    assert all(c["split"] == "train" and c["voice"] in man["voices"]["train"] for c in extra)
+    assert (more / "wav" / "train_0003.wav").read_bytes() != (more / "wav" / "train_0004.wav").read_bytes()
+
+
 def test_strokes_sit_at_lexicon_word_onsets(corpora):
     from bodyformer.model.corpus.mocap import activity_speed, motion_to_quats, parse_bvh
 

@@ -107,3 +107,36 @@ def test_prepare_cli_summary_and_errors(tiny, tmp_path):
                          capture_output=True, text=True)
     assert bad.returncode == 2
     assert "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_prepare_like_a_checkpoint_reuses_its_pca_statistics_and_skeleton(tiny, tmp_path):
+    """--like CKPT: a dataset with more clips gets the checkpoint's input space, not one fitted anew."""
+    from bodyformer.model.checkpoint import load_checkpoint
+
+    cache = tmp_path / "cache"
+    prepare(tiny, cache, progress=False)
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(dict(d_model=32, n_heads=4, n_set_heads=4, n_enc_layers=1, n_dec_layers=1,
+                                   d_ff=64, window_frames=24, max_lookahead_frames=4, dropout=0.0)))
+    run = tmp_path / "run"
+    out = subprocess.run([str(BIN), "train", "--data", str(cache), "--out", str(run), "--config", str(cfg),
+                          "--stage", "crossmodal", "--steps", "1", "--batch-size", "2", "--seq-frames", "32",
+                          "--device", "cpu"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    ck = load_checkpoint(run / "model.pt")
+    bigger = make_tiny_dataset(tmp_path / "bigger", n_clips=5)
+    fitted, like = tmp_path / "fitted", tmp_path / "like"
+    prepare(bigger, fitted, progress=False)
+    out = subprocess.run([str(BIN), "prepare", str(bigger), "--out", str(like), "--like", str(run / "model.pt")],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    a, b = TrainingData.load(fitted), TrainingData.load(like)
+    assert not np.allclose(a.speech_mean, ck.stats["speech_mean"])          # five clips fit other statistics
+    for k in ("pose_mean", "pose_std", "speech_mean", "speech_std"):
+        np.testing.assert_allclose(getattr(b, k), np.maximum(ck.stats[k], 1e-3) if k == "pose_std" else ck.stats[k],
+                                   rtol=1e-6)
+    np.testing.assert_allclose(b.pca["components"], ck.pca["components"])
+    assert b.skeleton == json.loads(json.dumps(ck.skeleton))
+    bad = subprocess.run([str(BIN), "prepare", str(bigger), "--out", str(tmp_path / "bad"), "--like",
+                          str(tmp_path / "missing.pt")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr

@@ -92,6 +92,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hours", type=float, default=1.0, help="total duration to make (default 1.0)")
     parser.add_argument("--seed", type=int, default=1, help="random seed; the same seed gives the same files")
     parser.add_argument("--clips", type=int, default=None, help="make exactly N clips (overrides --hours)")
+    parser.add_argument("--extra-train-hours", type=float, default=0.0, metavar="H",
+                        help="after the clips of --hours/--clips, about H hours more of training clips (training "
+                             "voices and texts only): the validation and test splits stay byte for byte those of "
+                             "the build without them, so models trained on more data are measured on the same "
+                             "test clips (default 0)")
     parser.add_argument("--max-mocap", type=int, default=None,
                         help="read only N mocap files, spread over the gesture contents (for quick builds)")
     parser.add_argument("--clip-seconds", type=float, nargs=2, default=(20.0, 40.0), metavar=("MIN", "MAX"),
@@ -377,14 +382,18 @@ def run(args: argparse.Namespace) -> int:
     n_clips = args.clips if args.clips is not None else max(1, int(round(args.hours * 3600 / ((lo_s + hi_s) / 2))))
     if n_clips < 1:
         raise UserError("--clips must be at least 1.")
+    extra_hours = float(getattr(args, "extra_train_hours", 0.0) or 0.0)
+    if extra_hours < 0:
+        raise UserError("--extra-train-hours must be 0 or more.")
+    n_extra = int(round(extra_hours * 3600 / ((lo_s + hi_s) / 2)))
     out: Path = args.out
     for sub in ("wav", "bvh", "tsv"):
         (out / sub).mkdir(parents=True, exist_ok=True)
-    splits = clip_splits(n_clips, args.seed)
+    splits = clip_splits(n_clips, args.seed) + ["train"] * n_extra
     text_sets = texts.split_texts(args.seed)
     voices = voice_splits(args.seed)
     entries = []
-    for i in tqdm(range(n_clips), desc="clips", unit="clip"):
+    for i in tqdm(range(n_clips + n_extra), desc="clips", unit="clip"):
         split = splits[i]
         name = f"{split}_{i:04d}"
         engine = clip_engine(args.seed, i, split, engines, piper_fraction, piper_splits)
@@ -397,7 +406,7 @@ def run(args: argparse.Namespace) -> int:
     hours = sum(e["duration_s"] for e in entries) / 3600
     manifest = {
         "format": "bodyformer-corpus", "version": 2, "seed": args.seed, "fps": FPS,
-        "sample_rate_hz": SAMPLE_RATE_HZ, "hours": round(hours, 4),
+        "sample_rate_hz": SAMPLE_RATE_HZ, "hours": round(hours, 4), "extra_train_clips": n_extra,
         "mocap_files": lib.n_files, "units": {c: len(u) for c, u in sorted(lib.units.items())},
         "still_stretches": len(lib.stills), "voices": voices,
         "tts": {"engines": engines, "piper_voice": PIPER_VOICE if "piper" in engines else None,

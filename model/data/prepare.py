@@ -91,12 +91,23 @@ def add_arguments(parser) -> None:
     parser.add_argument("dataset", help="dataset folder (wav/ bvh/ tsv/, or Audio/ Motion/ Transcripts/)")
     parser.add_argument("--out", required=True, help="cache folder to write (created if missing)")
     parser.add_argument("--force", action="store_true", help="recompute every clip, ignoring the cache")
+    parser.add_argument("--like", default=None, metavar="CKPT",
+                        help="take the word PCA, the normalisation statistics and the skeleton template from this "
+                             "checkpoint instead of fitting them on the training split, so that `train --init CKPT` "
+                             "on a larger dataset reads its inputs in the space CKPT was trained in")
     parser.add_argument("--units-m", type=float, default=None,
                         help="metres per BVH unit (default: guessed; 0.01 for centimetre files)")
 
 
 def run(args) -> int:
-    summary = prepare(Path(args.dataset), Path(args.out), force=args.force, units_m=args.units_m)
+    like = None
+    if getattr(args, "like", None):
+        from bodyformer.model.checkpoint import load_checkpoint
+        like = load_checkpoint(args.like)
+        if like.pca is None:
+            raise UserError(f"--like {args.like}: the checkpoint has no word PCA to reuse.")
+    summary = prepare(Path(args.dataset), Path(args.out), force=args.force, units_m=args.units_m,
+                      pca_state=like.pca if like else None, like=like)
     print(f"prepared {summary['clips']} clips, {summary['hours']:.2f} h, {summary['frames']} frames "
           f"({summary['recomputed']} computed, {summary['clips'] - summary['recomputed']} from cache) -> {args.out}")
     return 0
@@ -245,8 +256,9 @@ def _atomic_write_text(path: Path, text: str) -> None:
 
 
 def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_state=None,
-            progress: bool = True) -> dict:
-    """Build (or refresh) the cache in `out`; returns a summary dict."""
+            progress: bool = True, like=None) -> dict:
+    """Build (or refresh) the cache in `out`; returns a summary dict. `like` (a Checkpoint): its
+    normalisation statistics and skeleton stand for the ones fitted on the training split."""
     from tqdm import tqdm
 
     from bodyformer.model.speech.words import WordPCA
@@ -323,6 +335,12 @@ def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_
         "speech_mean": speech_all.mean(0).astype(np.float32), "speech_std": speech_all.std(0).astype(np.float32),
         "pca_mean": pca_state_np["mean"], "pca_components": pca_state_np["components"],
     })
+    if like is not None:
+        for k in ("pose_mean", "pose_std", "speech_mean", "speech_std"):
+            if np.shape(like.stats[k]) != arrays_out[k].shape:
+                raise UserError(f"--like: the checkpoint's {k} has shape {np.shape(like.stats[k])}, this dataset's "
+                                f"{arrays_out[k].shape}: it was trained on another skeleton or speech features.")
+            arrays_out[k] = np.asarray(like.stats[k], np.float32)
 
     frames = sum(c["frames"] for c in meta_clips)
     first = per_clip[0][1]
@@ -333,6 +351,10 @@ def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_
     skeleton["template"] = _template(train, joint_idx)
     # the humanoid retargeting takes each bone's twist from a natural pose (motion/humanoid.py)
     skeleton["reference_rot"] = skeleton["template"]["local_rot"]
+    if like is not None:
+        if like.skeleton.get("names") != skeleton.get("names"):
+            raise UserError("--like: the checkpoint was trained on another skeleton than this dataset's.")
+        skeleton = dict(like.skeleton)
     meta = {
         "format": CACHE_FORMAT, "version": CACHE_VERSION, "fps": 20, "dataset": str(dataset), "layout": layout,
         "mel_dim": 27, "speech_dim": 27 + 32, "pose_dim": int(first["pose"].shape[1]),
