@@ -361,10 +361,13 @@ class BodyFormer(nn.Module):
 
     # -- the training passes ---------------------------------------------------------------
     def forward(self, speech, frames: Frames, prev_pose, enc_mask, self_mask, cross_mask,
-                target_pose=None, is_start=None, valid=None, eta=None):
+                target_pose=None, is_start=None, valid=None, eta=None, keyword_logits=None):
         """Cross-modal pass. With target_pose, eta is sampled from the posterior
-        (reparameterised); else eta (B, d) or (B, T, d) is used, or drawn from the prior."""
-        keyword_logits = self.spot_keywords(speech) if self.keyword_spotter is not None else None
+        (reparameterised); else eta (B, d) or (B, T, d) is used, or drawn from the prior.
+        keyword_logits: the spotter's output when computed from other speech than the encoder reads
+        (`train --audio-dropout`); by default the spotter hears `speech`."""
+        if keyword_logits is None and self.keyword_spotter is not None:
+            keyword_logits = self.spot_keywords(speech)
         memory = self.encode(speech, frames, enc_mask, keyword_logits)
         mu_q = logvar_q = None
         if eta is None and target_pose is not None:

@@ -469,7 +469,7 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
 def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
                       weight_envelope: float = 0.0, joint_dim_weights=None, weight_lexicon: float = 0.0,
                       weight_keyword: float = 0.0, keyword_splice: float = 0.0,
-                      weight_exemplar: float = 0.0, exemplar_bank=None):
+                      weight_exemplar: float = 0.0, exemplar_bank=None, audio_dropout: float = 0.0):
     import torch
     from bodyformer.model import exemplars, losses
     from bodyformer.model.bodyformer import Frames
@@ -516,8 +516,16 @@ def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
             speech = losses.spec_augment(speech_in, gen, mel_dim=cfg.mel_dim)
             prev, _ = losses.frame_dropout(batch["prev_pose"], gen,
                                            p_drop if cfg.feed_previous_pose else 1.0)
-            out = m(speech, frames, prev, enc_mask, dec_mask, cross_mask,
-                    target_pose=batch["pose"], is_start=batch["is_start"], valid=valid)
+            heard, spotted = speech, None
+            if audio_dropout and m.keyword_spotter is not None:
+                # a share of the crops without their sound for the encoder (the spotter still hears it), so
+                # the decoder has to make the gesture from what the spotter names
+                spotted = m.spot_keywords(speech)
+                mute = torch.rand(B, generator=gen).to(dev) < audio_dropout
+                heard = speech.clone()
+                heard[..., : cfg.mel_dim] = torch.where(mute[:, None, None], 0.0, speech[..., : cfg.mel_dim])
+            out = m(heard, frames, prev, enc_mask, dec_mask, cross_mask,
+                    target_pose=batch["pose"], is_start=batch["is_start"], valid=valid, keyword_logits=spotted)
             frame_w = valid.float() * (1.0 + weight_lexicon * batch["lexicon"]) if weight_lexicon else valid
             lg = losses.joint_loss(out["pose"], batch["pose"], frame_w, self.joint_w)
             lm = losses.magnitude_loss(out["pose"], batch["pose"], valid, root_dim=cfg.root_dim)
@@ -659,6 +667,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --init and --keyword-weight: draw the keyword spotter's weights afresh "
                              "(its way into the model kept), e.g. to retrain one that learned its training "
                              "sentences with --keyword-splice")
+    parser.add_argument("--audio-dropout", type=float, default=0.0, metavar="P",
+                        help="with a keyword spotter: share of the cross-modal crops whose audio the encoder does not "
+                             "get (the spotter still hears it), so the decoder learns to make a word's gesture from "
+                             "the class the spotter names and not from having heard the training clip; default 0")
     parser.add_argument("--exemplar-weight", type=float, default=0.0, metavar="W",
                         help="cross-modal stage: add W x a soft nearest-neighbour classification of the motion "
                              "around each lexicon word's onset against the training split's real gestures "
@@ -740,12 +752,16 @@ def run(args: argparse.Namespace) -> int:
 
     if args.batch_size < 1 or args.seq_frames < 2:
         raise UserError("--batch-size must be >= 1 and --seq-frames >= 2.")
+    if not 0.0 <= float(getattr(args, "audio_dropout", 0.0)) <= 1.0:
+        raise UserError("--audio-dropout is a share of the crops: give a value from 0 to 1.")
     if not 0.0 <= float(getattr(args, "word_dropout", 0.0)) <= 1.0:
         raise UserError("--word-dropout is a share of the crops: give a value from 0 to 1.")
     if not 0.0 <= float(getattr(args, "keyword_splice", 0.0)) <= 1.0:
         raise UserError("--keyword-splice is a share of the spotter's loss: give a value from 0 to 1.")
     if float(getattr(args, "keyword_splice", 0.0)) > 0 and not float(getattr(args, "keyword_weight", 0.0)) > 0:
         raise UserError("--keyword-splice trains the keyword spotter: give --keyword-weight too.")
+    if float(getattr(args, "audio_dropout", 0.0)) > 0 and not float(getattr(args, "keyword_weight", 0.0)) > 0:
+        raise UserError("--audio-dropout leaves the decoder the keyword spotter's output: give --keyword-weight too.")
     if getattr(args, "keyword_data", None) and not float(getattr(args, "keyword_splice", 0.0)) > 0:
         raise UserError("--keyword-data gives pieces to --keyword-splice: give --keyword-splice too.")
     if getattr(args, "keyword_reset", False) and not float(getattr(args, "keyword_weight", 0.0)) > 0:
@@ -887,6 +903,7 @@ def _trained_info(args, progress, device, seconds, speech_view: str = "live") ->
             "keyword_weight": float(getattr(args, "keyword_weight", 0.0)),
             "exemplar_weight": float(getattr(args, "exemplar_weight", 0.0)),
             "word_dropout": float(getattr(args, "word_dropout", 0.0)),
+            "audio_dropout": float(getattr(args, "audio_dropout", 0.0)),
             "keyword_splice": float(getattr(args, "keyword_splice", 0.0)),
             "keyword_reset": bool(getattr(args, "keyword_reset", False)),
             "keyword_data": getattr(args, "keyword_data", None),
@@ -956,7 +973,8 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
                                     float(getattr(args, "lexicon_weight", 0.0)),
                                     float(getattr(args, "keyword_weight", 0.0)) if stage == "crossmodal" else 0.0,
                                     float(getattr(args, "keyword_splice", 0.0)) if stage == "crossmodal" else 0.0,
-                                    weight_exemplar, bank)
+                                    weight_exemplar, bank,
+                                    float(getattr(args, "audio_dropout", 0.0)) if stage == "crossmodal" else 0.0)
     step_module.to(device)
     runner = step_module
     if dist_info.world > 1:

@@ -564,3 +564,36 @@ def test_exemplar_weight_adds_the_gesture_exemplar_loss_and_it_falls(tiny_config
     with pytest.raises(UserError, match="keyword labels"):
         train_mod.run(make_args(plain, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
                                 batch_size=4, seq_frames=32, device="cpu", exemplar_weight=1.0))
+
+
+def test_audio_dropout_hides_the_sound_from_the_encoder_but_not_from_the_spotter(tiny_config, tmp_path):
+    """--audio-dropout 1: the encoder's speech projection gets no gradient through its mel inputs (they
+    are the training mean, zero), the spotter still learns from the mel; without a spotter it is an error."""
+    from bodyformer.model.bodyformer import BodyFormer
+    from bodyformer.model.config import ModelConfig
+
+    data = synthetic_data(n_clips=2)
+    for c in data.clips:
+        mel = c["speech"][:, :27]
+        c["keyword"] = np.where(mel[:, 1] > np.quantile(mel[:, 1], 0.7), 1, 0)
+    data.keyword_classes = ["bow"]
+    crops = train_mod._crop_dataset(data, data.clips, 32, seed=0)
+    batch = {k: torch.as_tensor(np.stack([crops[i][k] for i in range(4)])) for k in crops[0]}
+    torch.manual_seed(0)
+    cfg = ModelConfig(**TINY, pose_dim=POSE_DIM, speech_dim=59, n_keyword_classes=1, feed_previous_pose=False)
+    grads = {}
+    for p in (0.0, 1.0):
+        model = BodyFormer(cfg)
+        torch.nn.init.normal_(model.keyword_in.weight, std=0.1)      # the spotter's way in is open
+        step = train_mod._make_step_module(model, weight_keyword=1.0, audio_dropout=p)
+        out = step(batch, "crossmodal", 1, torch.zeros(4, dtype=torch.long), torch.Generator().manual_seed(0), 1.0, 1.0)
+        out["loss"].backward()
+        grads[p] = (model.speech_in.fc1.weight.grad[:, :27].abs().sum().item(),
+                    model.keyword_spotter.out.weight.grad.abs().sum().item())
+    assert grads[0.0][0] > 0 and grads[1.0][0] == 0.0          # the encoder hears nothing
+    assert grads[1.0][1] > 0                                   # the spotter still does
+    cache = tmp_path / "cache"
+    data.save(cache)
+    with pytest.raises(UserError, match="keyword-weight"):
+        train_mod.run(make_args(cache, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
+                                batch_size=4, seq_frames=32, device="cpu", audio_dropout=0.5))
