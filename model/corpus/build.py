@@ -377,14 +377,14 @@ def run(args: argparse.Namespace) -> int:
     lo_s, hi_s = sorted(args.clip_seconds)
     if lo_s < 4:
         raise UserError("--clip-seconds: clips must be at least 4 s long.")
+    extra_hours = float(getattr(args, "extra_train_hours", 0.0) or 0.0)
+    if extra_hours < 0:
+        raise UserError("--extra-train-hours must be 0 or more.")
     lexicon = load_lexicon()
     lib = load_library(args.mocap, lexicon, args.max_mocap, progress=tqdm)
     n_clips = args.clips if args.clips is not None else max(1, int(round(args.hours * 3600 / ((lo_s + hi_s) / 2))))
     if n_clips < 1:
         raise UserError("--clips must be at least 1.")
-    extra_hours = float(getattr(args, "extra_train_hours", 0.0) or 0.0)
-    if extra_hours < 0:
-        raise UserError("--extra-train-hours must be 0 or more.")
     n_extra = int(round(extra_hours * 3600 / ((lo_s + hi_s) / 2)))
     out: Path = args.out
     for sub in ("wav", "bvh", "tsv"):

@@ -103,6 +103,8 @@ def run(args) -> int:
     like = None
     if getattr(args, "like", None):
         from bodyformer.model.checkpoint import load_checkpoint
+        if not Path(args.like).is_file():
+            raise UserError(f"--like {args.like}: no such checkpoint file.")
         like = load_checkpoint(args.like)
         if like.pca is None:
             raise UserError(f"--like {args.like}: the checkpoint has no word PCA to reuse.")
