@@ -72,5 +72,5 @@ def test_no_onset_gives_a_zero_loss_that_still_backpropagates():
     pred = torch.zeros(2, 40, D, requires_grad=True)
     loss, _, n = exemplars.exemplar_loss(pred, torch.zeros(2, 40, dtype=torch.long), torch.ones(2, 40, dtype=torch.bool),
                                          bank, torch.ones(D))
-    assert n == 0 and float(loss) == 0.0
+    assert n == 0 and float(loss.detach()) == 0.0
     loss.backward()
