@@ -3,10 +3,10 @@ generated motion should look like *some* real gesture of the word's class, not l
 
 Why: the joint loss (eq. 7) is a squared error, and one class has several gestures (a wave is left,
 right, both hands or a bye) placed at random by the corpus builder. Speech cannot tell which one the
-recording holds, so the least-squares answer is their mean, which looks like none of them (the
-nearest-template semantics measure, model/corpus/semantics.py, classes it as a beat or a nod). The
-variational latent does not pick one either: its posterior sits on the prior (a diagnostic in
-docs/RESULTS.md, "A loss for the gesture, not its average"). This term is a soft nearest-neighbour
+recording holds, so the least-squares answer is their mean, which looks like none of them to the
+nearest-template semantics measure (model/corpus/semantics.py). The variational latent does not pick
+one either: its posterior sits on the prior (docs/RESULTS.md, "The latent, memorised clips, and three
+hours of paired data", which also measures this term). This term is a soft nearest-neighbour
 classification (neighbourhood components analysis, Goldberger et al. 2004) of the generated window
 against the ground-truth windows of the training split: the loss is low when the window is close to
 any exemplar of the right class and far from the other classes' exemplars, whichever of them it is.
@@ -69,9 +69,6 @@ class ExemplarBank:
     @property
     def class_ids(self) -> list[int]:
         return sorted(int(c) for c in torch.unique(self.classes))
-
-    def to(self, device) -> "ExemplarBank":
-        return ExemplarBank(self.vectors.to(device), self.classes.to(device), self.tau, self.half)
 
 
 def build_bank(clips, pose_mean, pose_std, dim_weights, half: int = WINDOW_HALF_FRAMES,
