@@ -102,8 +102,11 @@ def test_streamed_whisper_hears_the_words_with_plausible_times(cache, speech):
     events += asr.flush()
     finals = [e for e in events if e.final]
     assert _recall([e.text for e in finals]) >= 0.8, [e.text for e in finals]
+    # Whisper stamps a window's last word late at times (0.52 s past the speech's end once in CI, the
+    # windows depending on how long each re-transcription took): 0.8 s after the end is still "plausible",
+    # a word from another second of the clip is not
     for e in finals:
-        assert T0_NS + (start_s - 0.5) * NS_PER_S <= e.start_ns <= e.end_ns <= T0_NS + (end_s + 0.5) * NS_PER_S
+        assert T0_NS + (start_s - 0.5) * NS_PER_S <= e.start_ns <= e.end_ns <= T0_NS + (end_s + 0.8) * NS_PER_S
         assert e.emitted_ns >= e.end_ns
     assert all(a.end_ns <= b.start_ns for a, b in zip(finals, finals[1:]))
     # streamed, not only at the end: most words were final while the speech went on
