@@ -108,8 +108,7 @@ def run(args) -> int:
         like = load_checkpoint(args.like)
         if like.pca is None:
             raise UserError(f"--like {args.like}: the checkpoint has no word PCA to reuse.")
-    summary = prepare(Path(args.dataset), Path(args.out), force=args.force, units_m=args.units_m,
-                      pca_state=like.pca if like else None, like=like)
+    summary = prepare(Path(args.dataset), Path(args.out), force=args.force, units_m=args.units_m, like=like)
     print(f"prepared {summary['clips']} clips, {summary['hours']:.2f} h, {summary['frames']} frames "
           f"({summary['recomputed']} computed, {summary['clips'] - summary['recomputed']} from cache) -> {args.out}")
     return 0
@@ -260,7 +259,9 @@ def _atomic_write_text(path: Path, text: str) -> None:
 def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_state=None,
             progress: bool = True, like=None) -> dict:
     """Build (or refresh) the cache in `out`; returns a summary dict. `like` (a Checkpoint): its
-    normalisation statistics and skeleton stand for the ones fitted on the training split."""
+    word PCA, normalisation statistics and skeleton stand for the ones fitted on the training split."""
+    if like is not None and pca_state is None:
+        pca_state = like.pca
     from tqdm import tqdm
 
     from bodyformer.model.speech.words import WordPCA
