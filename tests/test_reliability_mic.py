@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import queue
+import signal
 import subprocess
 import sys
 import threading
@@ -138,7 +139,10 @@ def test_a_lost_microphone_ends_in_one_sentence_and_keeps_the_recording(pulse_au
 
 def test_with_reconnect_the_engine_waits_for_the_microphone_and_resumes(pulse_audio, tiny_checkpoint,
                                                                        speech, tmp_path):
-    proc = _live(pulse_audio, tiny_checkpoint, tmp_path, "--reconnect", "--duration-s", "8")
+    # No --duration-s: the silence fed while the microphone is away counts as audio, so a fixed
+    # duration could run out while a slow machine is still restarting PulseAudio. SIGTERM ends the
+    # run instead, once frames made after the resume are on disk (it stops like the end of input).
+    proc = _live(pulse_audio, tiny_checkpoint, tmp_path, "--reconnect")
     err = StderrLines(proc)
     try:
         err.wait_for("listening to microphone")
@@ -150,8 +154,11 @@ def test_with_reconnect_the_engine_waits_for_the_microphone_and_resumes(pulse_au
         wait_frames(tmp_path / "mic.bvh", before + 20, proc)     # silence keeps the avatar going
         start_pulse_again(pulse_audio)
         err.wait_for("is back; resuming")
+        resumed = counted_frames(tmp_path / "mic.bvh")
         pulse_audio.play(speech)
-        proc.wait(90)
+        wait_frames(tmp_path / "mic.bvh", resumed + 40, proc)    # the microphone feeds the engine again
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(60)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -159,5 +166,5 @@ def test_with_reconnect_the_engine_waits_for_the_microphone_and_resumes(pulse_au
     text = "".join(err.lines)
     assert proc.returncode == 0, text
     summary = json.loads((tmp_path / "s.json").read_text())
-    assert summary["mic_losses"] == 1 and summary["frames"] >= 160      # 8 s of audio (+ lookahead)
+    assert summary["mic_losses"] == 1 and summary["frames"] >= resumed + 40, summary
     assert read_bvh(tmp_path / "mic.bvh").num_frames == summary["frames"]
