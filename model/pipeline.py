@@ -51,12 +51,12 @@ class WordFeaturizer:
     """Recognised words -> (feature, predicted next words' features), past context only."""
 
     def __init__(self, pca, embedder=None, predictor=None):
-        from bodyformer.model.speech.nextword import NextWordPredictor
+        from bodyformer.model.speech.wordview import word_track_predictor
         from bodyformer.model.speech.words import WordEmbedder
 
         self.pca = pca
         self.embedder = embedder or WordEmbedder()
-        self.predictor = predictor or NextWordPredictor()
+        self.predictor = predictor or word_track_predictor()
         self.history: list[str] = []
 
     def _predicted(self) -> np.ndarray:

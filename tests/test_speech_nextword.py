@@ -60,3 +60,29 @@ def test_accuracy_on_real_text(predictor):
         assert acc["n"] > 100
         assert acc["top5"] > acc["top1"] >= 0.05  # observed about 0.11 top-1, 0.22-0.33 top-5
         assert acc["top1"] > 100 * chance
+
+
+def test_never_guess_leaves_words_out_of_the_vocabulary(predictor):
+    # "that" is the plain predictor's top guess after "i think"; left out, the next best stands
+    assert predictor.predict(["I", "think"], 1) == ["that"]
+    careful = NextWordPredictor(never_guess=["That"])
+    assert "that" not in careful.vocab and len(careful.vocab) == VOCAB_SIZE
+    guess = careful.predict(["I", "think"], 1)
+    assert guess == [w for w in predictor.predict(["I", "think"], 5) if w != "that"][:1]
+    assert careful.predict(["that"], 1) == predictor.predict(["that"], 1)  # it may stand in a history
+
+
+@pytest.mark.skipif(not TRANSCRIPTS.is_dir(), reason="../shared is not beside the checkout")
+def test_the_word_track_never_guesses_a_gesture_word(predictor):
+    from bodyformer.model.corpus.lexicon import load_lexicon
+    from bodyformer.model.speech.wordview import word_track_predictor
+
+    lexicon = load_lexicon()
+    track = word_track_predictor()
+    words = [w.text for w in read_transcript(TRANSCRIPTS / "trinity_google_asr_jeremy_howard.json")][:300]
+    plain_guesses, track_guesses = [], []
+    for i in range(len(words)):
+        plain_guesses += predictor.predict_sequence(words[:i + 1], 3)
+        track_guesses += track.predict_sequence(words[:i + 1], 3)
+    assert any(lexicon.lookup(w) for w in plain_guesses)      # the n-gram alone does guess them
+    assert not any(lexicon.lookup(w) for w in track_guesses)

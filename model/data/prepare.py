@@ -48,7 +48,7 @@ from bodyformer.model.errors import UserError
 
 CACHE_FORMAT = "bodyformer-cache"
 CACHE_VERSION = 1
-FEATURE_VERSION = 1  # bump when a per-clip feature changes meaning
+FEATURE_VERSION = 2  # bump when a per-clip feature changes meaning (2: predictions never guess a lexicon word)
 N_PREDICTED = 3
 FAR_LOOKAHEAD = 20  # frames: the second live word view, for training batches drawn with a long lookahead
 LEXICON_WINDOW_S = 0.5  # the semantics window (corpus/semantics.py WINDOW_S): where the gesture should show
@@ -151,8 +151,8 @@ class _Tools:
     @property
     def predictor(self):
         if self._predictor is None:
-            from bodyformer.model.speech.nextword import NextWordPredictor
-            self._predictor = NextWordPredictor()
+            from bodyformer.model.speech.wordview import word_track_predictor
+            self._predictor = word_track_predictor()
         return self._predictor
 
 

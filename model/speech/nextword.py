@@ -14,7 +14,9 @@ continuations of a history, so the predictor scores every word of a restricted v
 - ``NGramModel.write(..., "arpa")`` crashes in this version and is never used.
 
 History words are normalised with ``normalise_word``; words the LM does not know are kept (the LM
-backs off to shorter histories for them).
+backs off to shorter histories for them). ``never_guess`` words are left out of the vocabulary: they
+may stand in a history but are never predicted (the word track's predictor leaves out the gesture
+lexicon, model/speech/wordview.py ``word_track_predictor``).
 """
 
 from __future__ import annotations
@@ -48,7 +50,8 @@ def lm_dir() -> Path:
 class NextWordPredictor:
     """Top-k next words after a history, from the pocketsphinx trigram LM."""
 
-    def __init__(self, vocab_size: int = VOCAB_SIZE, lm_path=None, dict_path=None):
+    def __init__(self, vocab_size: int = VOCAB_SIZE, lm_path=None, dict_path=None,
+                 never_guess: Iterable[str] = ()):
         from pocketsphinx import NGramModel
 
         base = lm_dir()
@@ -59,6 +62,7 @@ class NextWordPredictor:
                 raise UserError(f"{p}: the pocketsphinx language model file is missing; "
                                 "reinstall pocketsphinx==5.1.1.")
         self._lm = NGramModel.readfile(str(lm_path))
+        self.never_guess = frozenset(n for n in (normalise_word(w) for w in never_guess) if n)
         self.vocab = self._rank_vocab(dict_path, int(vocab_size))
         self._cache: OrderedDict[tuple[str, ...], list[str]] = OrderedDict()
 
@@ -70,7 +74,7 @@ class NextWordPredictor:
                 if head and not head.startswith("<"):
                     words.add(head)
         scored = [(self._lm.prob([w]), w) for w in words]
-        scored = [(s, w) for s, w in scored if s > _UNKNOWN_SCORE]
+        scored = [(s, w) for s, w in scored if s > _UNKNOWN_SCORE and w not in self.never_guess]
         scored.sort(key=lambda sw: (-sw[0], sw[1]))
         return [w for _, w in scored[:size]]
 

@@ -20,6 +20,12 @@ Timing (in frames of 1/20 s; times may be fractional):
      using the predictions after the empty history);
   3. else zero.
 
+The predictions come from ``word_track_predictor()``, in training and live alike: the n-gram with the
+gesture lexicon's words (model/corpus/lexicon.json) left out of what it may guess. A recognised
+word may name a gesture; a guess must not: the n-gram's lexicon guesses ("that", "first", "way",
+"there") were right about the coming words' class 14 % of the time on the test split, and each made
+the avatar point or raise its hands at a word nobody said (docs/RESULTS.md, "Guesses that gestured").
+
 ``live_word_view`` computes this for a whole clip; ``LiveWordView`` is the same rule as a sans-I/O
 object that the realtime word track drives frame by frame; they agree exactly.
 """
@@ -36,6 +42,15 @@ from bodyformer.model.speech.audio import FPS
 PREDICTED_WORD_FRAMES = 6  # 300 ms per predicted word
 KEEP_WORDS = 256           # LiveWordView forgets words older than this many arrivals once they are over
 MAX_PREDICTED = 3
+
+
+def word_track_predictor():
+    """The next-word predictor of the word track: never guesses a gesture-lexicon word."""
+    from bodyformer.model.corpus.lexicon import load_lexicon
+    from bodyformer.model.speech.nextword import NextWordPredictor
+
+    return NextWordPredictor(never_guess=load_lexicon().word_class)
+
 
 # Recognition delay (word end -> word available), seconds, drawn uniformly: the central 90 % (p5-p95)
 # of pocketsphinx's measured emission lag on the corpus's Piper test speech (docs/RESULTS.md, "ASR on
