@@ -193,6 +193,17 @@ class MicStats:
     callbacks: int = 0
 
 
+def _skip_portaudio_teardown() -> None:
+    """A stream stop is stuck inside PortAudio (its device vanished): sounddevice's exit handler would
+    call Pa_Terminate on it and block the process's exit for good (seen: the error said, the recording
+    closed, then no exit). Leave that teardown to the operating system."""
+    import atexit
+
+    handler = getattr(_sounddevice(), "_exit_handler", None)
+    if handler is not None:
+        atexit.unregister(handler)
+
+
 class MicSource:
     """The microphone as timestamped 16 kHz chunks. Use as a context manager or start()/stop();
     iterate (or call ``read(timeout_s)``) to get chunks."""
@@ -357,6 +368,8 @@ class MicSource:
             closer = threading.Thread(target=close, name="mic-close", daemon=True)
             closer.start()
             closer.join(timeout=2.0)
+            if closer.is_alive():
+                _skip_portaudio_teardown()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
