@@ -158,6 +158,10 @@ class FramePipeline:
     def push_audio(self, chunk: np.ndarray) -> list[PoseFrame]:
         return self._push_mel(self.mel.push(np.asarray(chunk, np.float32)))
 
+    def frames_at_finish(self) -> int:
+        """How many poses the stream will have made in all once `finish` is called now."""
+        return self.frames_in + self.mel.frames_pending()
+
     def finish(self) -> list[PoseFrame]:
         """End of stream: the padded last partial frame, then the last L poses."""
         out = self._push_mel(self.mel.flush())

@@ -338,6 +338,11 @@ class Engine:
         try:
             # the last poses first (the schedule is running), then the recogniser: words after
             # the end of the audio can change nothing
+            with self._cv:
+                # the stream's length is known before its last poses are made: the playout must
+                # not tick past it (a slow finish would send a held pose for a frame never made)
+                self._last_frame = self.pipeline.frames_at_finish() - 1
+                self._cv.notify_all()
             t0 = time.perf_counter()
             poses = self.pipeline.finish()
             self.compute_s += time.perf_counter() - t0

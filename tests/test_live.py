@@ -165,3 +165,29 @@ def test_live_from_a_pulseaudio_microphone(pulse_audio, tiny_checkpoint, tiny_da
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["frames"] >= 70 and summary["input"] == "mic"
     assert read_bvh(rec).motion.shape[0] == summary["frames"]
+
+
+def test_a_slow_end_of_stream_sends_no_pose_past_the_last_frame(tiny_dataset, tiny_checkpoint, tmp_path):
+    """The last poses (the lookahead's) are made after the audio ends; when that takes longer
+    than the playout delay, the ticks for them go out as held poses, and none goes out for a
+    frame the stream never had (a 2-core CI machine once sent 121 poses for 120 frames)."""
+    from bodyformer.realtime.engine import Engine, LiveOptions
+
+    audio, sr = read_wav(tiny_dataset / "wav" / "clip00.wav")
+    wav = tmp_path / "two.wav"
+    write_wav(wav, audio[: 2 * sr], sr)
+    engine = Engine(LiveOptions(input=str(wav), checkpoint=str(tiny_checkpoint), asr="none",
+                                vmc=None, ws=None, quiet=True, record=str(tmp_path / "two.bvh")))
+    try:
+        engine.setup()
+        finish = engine.pipeline.finish
+
+        def slow_finish():
+            time.sleep(0.6)                        # four ticks past the 150 ms delay
+            return finish()
+        engine.pipeline.finish = slow_finish
+        summary = engine.run()
+    finally:
+        engine.close()
+    assert summary["frames"] == 40 and read_bvh(tmp_path / "two.bvh").motion.shape[0] == 40
+    assert engine.ws_stats.sent == 40 and engine.ws_stats.underruns >= 1

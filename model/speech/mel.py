@@ -113,6 +113,10 @@ class StreamingMel:
         self.frames_emitted += n_new
         return _log_mel_of_windows(windows)
 
+    def frames_pending(self) -> int:
+        """How many frames `flush` would give now (the padded last partial frame: 0 or 1)."""
+        return int(self._buffer.size - _HISTORY > 0)
+
     def flush(self) -> np.ndarray:
         pending = self._buffer.size - _HISTORY
         if pending <= 0:
