@@ -353,11 +353,13 @@ class BodyFormer(nn.Module):
     def prior_params(self):
         return self.prior_mu, self.prior_logvar.clamp(*LOGVAR_RANGE)
 
-    def sample_prior(self, generator: torch.Generator | None = None, n: int = 1):
-        """n draws of eta ~ p(eta), (n, d). The noise is drawn on the CPU so seeds agree everywhere."""
+    def sample_prior(self, generator: torch.Generator | None = None, n: int = 1, scale: float = 1.0):
+        """n draws of eta ~ p(eta), (n, d). The noise is drawn on the CPU so seeds agree everywhere.
+        scale multiplies the prior's standard deviation (1: the prior; 0: its mean, every seed alike);
+        the same generator state gives the same direction at every scale."""
         mu, logvar = self.prior_params()
         noise = torch.randn(n, self.cfg.d_model, generator=generator).to(mu.device)
-        return mu + torch.exp(0.5 * logvar) * noise
+        return mu + float(scale) * torch.exp(0.5 * logvar) * noise
 
     # -- the training passes ---------------------------------------------------------------
     def forward(self, speech, frames: Frames, prev_pose, enc_mask, self_mask, cross_mask,

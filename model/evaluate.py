@@ -69,6 +69,7 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.variety import DEFAULT_VARIETY, add_variety_argument, check_variety
 
 FPS = 20
 ONE_SECOND_FRAMES = 20
@@ -102,6 +103,7 @@ def add_arguments(parser) -> None:
                         help="processes generating clips in parallel, one model thread each (default 2)")
     parser.add_argument("--extractor-steps", type=int, default=None,
                         help="training steps for a new FGD extractor (default 1200)")
+    add_variety_argument(parser)
 
 
 # --------------------------------------------------------------------------- inputs
@@ -278,13 +280,14 @@ class MemoFeaturizer:
         return feature, (predicted if self.predict else self._empty())
 
 
-def stream_poses(ckpt, audio: np.ndarray, words, seed: int, lookahead_frames: int, featurizer) -> np.ndarray:
+def stream_poses(ckpt, audio: np.ndarray, words, seed: int, lookahead_frames: int, featurizer,
+                 variety: float = DEFAULT_VARIETY) -> np.ndarray:
     """(T, D) de-normalised poses through the live frame pipeline (the path synth_streaming takes)."""
     from bodyformer.model.synth import synth_streaming
 
     use_words = featurizer is not None
     return synth_streaming(ckpt, audio, words if use_words else [], seed, lookahead_frames,
-                           use_words=use_words, featurizer=featurizer)[0]
+                           use_words=use_words, featurizer=featurizer, variety=variety)[0]
 
 
 def _inner_featurizer(ckpt):
@@ -296,7 +299,8 @@ def _inner_featurizer(ckpt):
     return WordFeaturizer(WordPCA.from_state(ckpt.pca))
 
 
-def generate_clip(ckpt, offline_ckpt, audio, words, systems, seeds: int, inner, on_run=None) -> dict:
+def generate_clip(ckpt, offline_ckpt, audio, words, systems, seeds: int, inner, on_run=None,
+                  variety: float = DEFAULT_VARIETY) -> dict:
     """{system name: [poses (T, D) for seed 0, 1, ...]} for one clip: every streaming system, and
     the offline model when given. One word cache per clip serves every run (MemoFeaturizer)."""
     from bodyformer.model.synth import synth_offline
@@ -307,14 +311,14 @@ def generate_clip(ckpt, offline_ckpt, audio, words, systems, seeds: int, inner, 
         runs = []
         for seed in range(seeds):
             featurizer = MemoFeaturizer(inner, cache, system.predict_words) if inner is not None else None
-            runs.append(stream_poses(ckpt, audio, words, seed, system.lookahead_frames, featurizer))
+            runs.append(stream_poses(ckpt, audio, words, seed, system.lookahead_frames, featurizer, variety))
             if on_run:
                 on_run()
         out[system.name] = runs
     if offline_ckpt is not None:
         out["offline"] = []
         for seed in range(seeds):
-            out["offline"].append(synth_offline(offline_ckpt, audio, words, seed)[0])
+            out["offline"].append(synth_offline(offline_ckpt, audio, words, seed, variety=variety)[0])
             if on_run:
                 on_run()
     return out
@@ -331,11 +335,13 @@ def _worker_init(ckpt_path: str, offline_path: str | None) -> None:
     _WORKER["inner"] = _inner_featurizer(_WORKER["ckpt"])
 
 
-def _worker_generate(audio, words, systems, seeds: int) -> dict:
-    return generate_clip(_WORKER["ckpt"], _WORKER["offline"], audio, words, systems, seeds, _WORKER["inner"])
+def _worker_generate(audio, words, systems, seeds: int, variety: float) -> dict:
+    return generate_clip(_WORKER["ckpt"], _WORKER["offline"], audio, words, systems, seeds, _WORKER["inner"],
+                         variety=variety)
 
 
-def _generate_in_workers(ckpt, offline_ckpt, clips, systems, seeds: int, jobs: int, bar) -> list[dict]:
+def _generate_in_workers(ckpt, offline_ckpt, clips, systems, seeds: int, jobs: int, bar,
+                         variety: float = DEFAULT_VARIETY) -> list[dict]:
     """generate_clip for every clip in `jobs` processes (one model thread each), results in clip order."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
@@ -344,7 +350,7 @@ def _generate_in_workers(ckpt, offline_ckpt, clips, systems, seeds: int, jobs: i
     init = (str(ckpt.path), str(offline_ckpt.path) if offline_ckpt is not None else None)
     with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
                              initializer=_worker_init, initargs=init) as pool:
-        futures = [pool.submit(_worker_generate, c.audio, c.words, systems, seeds) for c in clips]
+        futures = [pool.submit(_worker_generate, c.audio, c.words, systems, seeds, variety) for c in clips]
         for f in futures:
             f.add_done_callback(lambda _: bar.update(n_runs))
         return [f.result() for f in futures]
@@ -588,7 +594,8 @@ def _extractor_for(dataset: Path, path: Path | None, skeleton: dict, decoder, st
 def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, seeds: int = 2,
              max_clips: int | None = None, offline_ckpt=None, extractor_path: Path | None = None,
              extractor_steps: int | None = None, progress: bool = True, jobs: int = 1,
-             condition: str = "clean", condition_seed: int = 0, tts: str = "all", quick: bool = False) -> dict:
+             condition: str = "clean", condition_seed: int = 0, tts: str = "all", quick: bool = False,
+             variety: float = DEFAULT_VARIETY) -> dict:
     """Generate and score every system on the split; returns the result dict (see run/--json)."""
     from tqdm import tqdm
 
@@ -604,6 +611,7 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
         raise UserError("--jobs must be at least 1")
     if max_clips is not None and max_clips < 1:
         raise UserError("--max-clips must be at least 1")
+    variety = check_variety(variety)
     from bodyformer.model.augment import CONDITIONS
 
     if condition not in CONDITIONS:
@@ -644,11 +652,11 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
         clip.motions["mean_pose"] = [np.tile(pose_mean, (clip.frames, 1))]
     jobs = max(1, min(int(jobs), len(clips)))
     if jobs > 1 and ckpt.path is not None and (offline_ckpt is None or offline_ckpt.path is not None):
-        generated = _generate_in_workers(ckpt, offline_ckpt, clips, systems, seeds, jobs, bar)
+        generated = _generate_in_workers(ckpt, offline_ckpt, clips, systems, seeds, jobs, bar, variety)
     else:
         inner = _inner_featurizer(ckpt)
         generated = [generate_clip(ckpt, offline_ckpt, c.audio, c.words, systems, seeds, inner,
-                                   on_run=lambda: bar.update(1)) for c in clips]
+                                   on_run=lambda: bar.update(1), variety=variety) for c in clips]
     for clip, motions in zip(clips, generated):
         clip.motions.update({k: [fit_length(r, clip.frames, loop=False) for r in v] for k, v in motions.items()})
     bar.close()
@@ -688,7 +696,7 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
     return {
         "data": str(dataset), "split": split, "tts": tts, "clips": [c.name for c in clips],
         "audio_s": float(sum(len(c.audio) for c in clips) / 16000), "frames": int(sum(c.frames for c in clips)),
-        "seeds": list(range(seeds)), "lookahead_ms": lookahead_ms,
+        "seeds": list(range(seeds)), "variety": variety, "lookahead_ms": lookahead_ms,
         "condition": condition, "condition_seed": condition_seed, "mode_accuracy": mode_accuracy(clips),
         "keyword_spotter": keyword_spotter_rate(ckpt, clips),
         "checkpoint": str(ckpt.path) if ckpt.path else None,
@@ -738,7 +746,9 @@ def _fmt(v, spec=".2f") -> str:
 def format_table(result: dict) -> str:
     systems = result["systems"]
     lines = [f"bodyformer eval: {len(result['clips'])} {result['split']} clips, {result['audio_s'] / 60:.1f} min "
-             f"of audio, seeds {' '.join(map(str, result['seeds']))}",
+             f"of audio, seeds {' '.join(map(str, result['seeds']))}"
+             + (f", variety {result['variety']:g}" if result.get("variety", DEFAULT_VARIETY) != DEFAULT_VARIETY
+                else ""),
              f"checkpoint {result['checkpoint']}" + (f", offline {result['offline_checkpoint']}"
                                                       if result["offline_checkpoint"] else ""),
              f"data {result['data']}; FGD extractor {result['extractor']['path']}",
@@ -784,7 +794,7 @@ def run(args) -> int:
                       extractor_path=Path(args.extractor) if args.extractor else None,
                       extractor_steps=args.extractor_steps, progress=True, jobs=args.jobs,
                       condition=args.condition, condition_seed=args.condition_seed, tts=args.tts,
-                      quick=args.quick)
+                      quick=args.quick, variety=args.variety)
     result = {"command": shlex.join(["bodyformer", *sys.argv[1:]]), **result}
     if args.json:
         print(json.dumps(result, indent=1))

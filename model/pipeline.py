@@ -33,6 +33,7 @@ from bodyformer.model.speech.modes import ModeTracker, StreamingVad
 from bodyformer.model.stance_hold import StanceHold, stance_dims
 from bodyformer.model.speech.wordview import MAX_PREDICTED, RECOGNITION_DELAY_RANGE_S, LiveWordView
 from bodyformer.model.streaming import StreamingGenerator
+from bodyformer.model.variety import DEFAULT_VARIETY, check_variety
 
 # Transcript words are shown as if an ASR had emitted them this long after their end.
 TRANSCRIPT_DELAY_S = float(np.mean(RECOGNITION_DELAY_RANGE_S))
@@ -89,7 +90,7 @@ class FramePipeline:
     def __init__(self, ckpt: Checkpoint, lookahead_frames: int = 1, seed: int = 0, start_frame: int = 0,
                  use_words: bool = True, featurizer: WordFeaturizer | None = None,
                  defer_words: bool = False, external_words: bool = False, keep_vad_log: bool = True,
-                 hold_stance: bool = True):
+                 hold_stance: bool = True, variety: float = DEFAULT_VARIETY):
         lo, hi = ckpt.lookahead_range
         if not lo <= lookahead_frames <= hi:
             from bodyformer.model.errors import UserError
@@ -104,7 +105,8 @@ class FramePipeline:
         self.mel = StreamingMel()
         self.vad = StreamingVad()
         self.modes = ModeTracker()
-        self.generator = StreamingGenerator(ckpt.model, self.lookahead, seed=seed, start_frame=start_frame)
+        self.generator = StreamingGenerator(ckpt.model, self.lookahead, seed=seed, start_frame=start_frame,
+                                            variety=check_variety(variety))
         # hips' rotation and legs follow slowly (model/stance_hold.py), then the speed limit
         self.stance = StanceHold(checkpoint_stance_dims(ckpt)) if hold_stance else None
         self.limiter = PoseLimiter(root_dim=ckpt.config.root_dim)

@@ -24,6 +24,7 @@ checkpoint's statistics); de-normalising and I/O belong to the caller.
 eta (Decision 9): in streaming, eta is drawn from the prior at the first frame and at every NS->SS
 change (mode goes from 0 to non-zero), from one torch.Generator seeded with `seed`, in frame order.
 The pose at frame t uses the eta of frame t. The offline mask draws once per clip.
+`variety` scales each draw's spread around the prior's mean (model/variety.py).
 
 End of stream: `finish()` (and `generate`) pads the speech with L frames of zeros (the normalised
 mean) that repeat the last mode and t', so the last L poses can be decoded.
@@ -36,6 +37,8 @@ import numpy as np
 import torch
 
 from bodyformer.model.bodyformer import BodyFormer, Frames
+from bodyformer.model.variety import DEFAULT_VARIETY
+
 
 
 # -- masks -----------------------------------------------------------------------------------
@@ -104,7 +107,8 @@ def eta_draw_frames(modes, kind: str = "streaming") -> np.ndarray:
     return draw
 
 
-def eta_schedule(model: BodyFormer, modes, seed: int = 0, kind: str = "streaming") -> torch.Tensor:
+def eta_schedule(model: BodyFormer, modes, seed: int = 0, kind: str = "streaming",
+                 variety: float = DEFAULT_VARIETY) -> torch.Tensor:
     """(T, d) eta per frame, drawn exactly as StreamingGenerator draws them."""
     gen = torch.Generator().manual_seed(int(seed))
     draw = eta_draw_frames(modes, kind)
@@ -112,7 +116,7 @@ def eta_schedule(model: BodyFormer, modes, seed: int = 0, kind: str = "streaming
     with torch.no_grad():
         for d in draw:
             if d:
-                eta = model.sample_prior(gen)[0]
+                eta = model.sample_prior(gen, scale=variety)[0]
             etas.append(eta)
     if not etas:
         return torch.zeros(0, model.cfg.d_model)
@@ -245,7 +249,7 @@ class StreamingGenerator:
     start_frame + frame_index. Pose frame t comes out once speech frame t + L is pushed."""
 
     def __init__(self, model: BodyFormer, lookahead_frames: int = 1, window_frames: int | None = None,
-                 seed: int = 0, start_frame: int = 0):
+                 seed: int = 0, start_frame: int = 0, variety: float = DEFAULT_VARIETY):
         model.eval()
         self.model = model
         self.lookahead = int(lookahead_frames)
@@ -255,6 +259,7 @@ class StreamingGenerator:
         self.encoder = StreamingEncoder(model, self.window)
         self.decoder = StreamingDecoder(model, self.window, self.lookahead, "streaming")
         self.generator = torch.Generator().manual_seed(int(seed))
+        self.variety = float(variety)
         self.pending: deque = deque()                # (mode, tprime, eta) of frames not yet decoded
         self.n_in = 0
         self.prev_mode: int | None = None
@@ -273,7 +278,7 @@ class StreamingGenerator:
         with torch.no_grad():
             for mode, tp in zip(modes, tprime):
                 if self.prev_mode is None or (self.prev_mode == 0 and mode != 0):
-                    self.eta = self.model.sample_prior(self.generator)[0]
+                    self.eta = self.model.sample_prior(self.generator, scale=self.variety)[0]
                 self.prev_mode = mode
                 self.pending.append((mode, tp, self.eta))
             self._encode(speech, modes, tprime)
@@ -311,7 +316,8 @@ class StreamingGenerator:
 
 
 def generate(model: BodyFormer, speech, modes, tprime, seed: int = 0, lookahead: int = 1,
-             mask: str | None = None, start_frame: int = 0, window_frames: int | None = None) -> np.ndarray:
+             mask: str | None = None, start_frame: int = 0, window_frames: int | None = None,
+             variety: float = DEFAULT_VARIETY) -> np.ndarray:
     """Whole-clip generation: one masked encoder pass, then cached autoregressive decoding.
 
     speech (T, 59) normalised, modes (T,), tprime (T,) -> poses (T, D) normalised. With the
@@ -338,7 +344,7 @@ def generate(model: BodyFormer, speech, modes, tprime, seed: int = 0, lookahead:
             enc_mask, _, _ = sequence_masks(len(md), kind, window, lookahead, device=device,
                                             slopes=model.attention_slopes())
             memory = model.encode(torch.tensor(sp, device=device)[None], frames, enc_mask)[0]
-            etas = eta_schedule(model, modes, seed, kind).to(device)
+            etas = eta_schedule(model, modes, seed, kind, variety).to(device)
             dec = StreamingDecoder(model, window, lookahead, kind)
             dec.add_memory(memory)
             out, prev = [], None

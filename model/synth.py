@@ -20,11 +20,13 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.variety import DEFAULT_VARIETY, add_variety_argument, check_variety
 
 CHUNK_SAMPLES = 800
 
 
 def add_arguments(parser) -> None:
+
     parser.add_argument("audio", help="input WAV (any sample rate; mono or stereo)")
     parser.add_argument("-o", "--out", required=True, help="output .bvh or .jsonl")
     parser.add_argument("--transcript", help="word timings (GENEA TSV or Trinity JSON); default: an ASR")
@@ -37,6 +39,7 @@ def add_arguments(parser) -> None:
     mode.add_argument("--offline", dest="mask", action="store_const", const="offline",
                       help="whole-clip bidirectional pass (needs an offline-trained checkpoint)")
     parser.add_argument("--seed", type=int, default=0, help="variation seed (default 0)")
+    add_variety_argument(parser)
     parser.add_argument("--checkpoint", help="model file (default: the bundled checkpoint)")
     parser.add_argument("--lookahead-ms", type=int, default=50, help="streaming lookahead (default 50)")
     parser.add_argument("--no-words", action="store_true", help="audio only: ignore words")
@@ -81,11 +84,13 @@ def read_words(audio, transcript, asr: str = "auto"):
     return transcribe(audio)
 
 
-def synth_streaming(ckpt, audio, words, seed=0, lookahead_frames=1, use_words=True, featurizer=None):
+def synth_streaming(ckpt, audio, words, seed=0, lookahead_frames=1, use_words=True, featurizer=None,
+                    variety=DEFAULT_VARIETY):
     """(poses (T, D) de-normalised, modes (T,), vad (T,)) through the live frame pipeline."""
     from bodyformer.model.pipeline import FramePipeline, transcript_arrival_frame
 
-    pipe = FramePipeline(ckpt, lookahead_frames, seed=seed, use_words=use_words, featurizer=featurizer)
+    pipe = FramePipeline(ckpt, lookahead_frames, seed=seed, use_words=use_words, featurizer=featurizer,
+                         variety=variety)
     for w in words or []:
         pipe.add_word(w.text, w.start_s, w.end_s, transcript_arrival_frame(w.end_s))
     frames = []
@@ -97,7 +102,7 @@ def synth_streaming(ckpt, audio, words, seed=0, lookahead_frames=1, use_words=Tr
     return poses, np.array([f.mode for f in frames]), np.array(pipe.vad_log, bool)
 
 
-def synth_offline(ckpt, audio, words, seed=0, use_words=True):
+def synth_offline(ckpt, audio, words, seed=0, use_words=True, variety=DEFAULT_VARIETY):
     from bodyformer.model.speech.mel import log_mel
     from bodyformer.model.speech.modes import causal_modes, voice_activity
     from bodyformer.model.speech.words import WordEmbedder, WordPCA, word_features
@@ -111,7 +116,8 @@ def synth_offline(ckpt, audio, words, seed=0, use_words=True):
         vectors = WordPCA.from_state(ckpt.pca).transform(WordEmbedder().embed([w.text for w in words]))
         word_feat = word_features(words, vectors, len(mel))
     speech = (np.concatenate([mel, word_feat], 1) - ckpt.stats["speech_mean"]) / ckpt.stats["speech_std"]
-    poses = generate(ckpt.model, speech.astype(np.float32), modes, tprime, seed=seed, mask="offline")
+    poses = generate(ckpt.model, speech.astype(np.float32), modes, tprime, seed=seed, mask="offline",
+                     variety=variety)
     return poses * ckpt.stats["pose_std"] + ckpt.stats["pose_mean"], modes, vad
 
 
@@ -150,6 +156,7 @@ def run(args) -> int:
     out = Path(args.out)
     if out.suffix.lower() not in (".bvh", ".jsonl"):
         raise UserError(f"output {out} must end in .bvh or .jsonl")
+    variety = check_variety(args.variety)
     ckpt = load_model(args.checkpoint)
     audio = read_audio(args.audio)
     words = [] if args.no_words else read_words(audio, args.transcript, getattr(args, "asr", "auto"))
@@ -158,12 +165,12 @@ def run(args) -> int:
         raise UserError("this checkpoint was trained with the streaming mask; use --streaming, or "
                         "--checkpoint an offline-trained model")
     if mask == "offline":
-        poses, modes, vad = synth_offline(ckpt, audio, words, args.seed, not args.no_words)
+        poses, modes, vad = synth_offline(ckpt, audio, words, args.seed, not args.no_words, variety)
     else:
         if args.lookahead_ms % 50:
             raise UserError("--lookahead-ms must be a multiple of 50 (one 20 fps frame)")
         poses, modes, vad = synth_streaming(ckpt, audio, words, args.seed, args.lookahead_ms // 50,
-                                            not args.no_words)
+                                            not args.no_words, variety=variety)
     write_output(out, ckpt, poses, modes)
     print(f"wrote {len(poses)} frames ({len(poses) / 20:.2f} s, {len(words)} words, {mask}) -> {out}")
     if args.stats:

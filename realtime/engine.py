@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.variety import DEFAULT_VARIETY, check_variety
 from bodyformer.realtime.histogram import Histogram
 
 FRAME_NS = 50_000_000
@@ -62,6 +63,7 @@ class LiveOptions:
     record: str | None = None
     log: str | None = None
     seed: int = 0
+    variety: float = DEFAULT_VARIETY         # seeds' spread (model/variety.py)
     threads: int = 1
     duration_s: float | None = None
     quiet: bool = False
@@ -217,13 +219,14 @@ class Engine:
             raise UserError("--lookahead-ms must be a multiple of 50 (one 20 fps frame)")
         if opts.fps not in (20, 30, 60):
             raise UserError("--fps must be 20, 30 or 60")
+        check_variety(opts.variety)
         self.ckpt = load_model(opts.checkpoint)
         self.outputs = PoseOutputs(self.ckpt)
         self.lookahead = opts.lookahead_ms // 50
         # with a transcript the words must be there from frame 0 (live == synth); with an ASR the
         # word models load in the background so the first pose does not wait for them
         asr_words = not opts.transcript and opts.asr != "none"
-        self.pipeline = FramePipeline(self.ckpt, self.lookahead, seed=opts.seed,
+        self.pipeline = FramePipeline(self.ckpt, self.lookahead, seed=opts.seed, variety=opts.variety,
                                       defer_words=asr_words and opts.asr_in_process,
                                       external_words=asr_words and not opts.asr_in_process,
                                       keep_vad_log=False)

@@ -7,6 +7,7 @@ import signal
 import sys
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.variety import add_variety_argument
 from bodyformer.realtime.engine import DEFAULT_DELAY_MS, Engine, LiveOptions, format_summary, print_err
 
 
@@ -35,6 +36,7 @@ def add_arguments(parser) -> None:
     model.add_argument("--lookahead-ms", type=int, default=50,
                        help="future audio the model may hear, a multiple of 50 (default 50)")
     model.add_argument("--seed", type=int, default=0, help="variation seed (default 0)")
+    add_variety_argument(model)
     model.add_argument("--threads", type=int, default=1, help="torch threads for the model (default 1)")
     out = parser.add_argument_group("outputs")
     out.add_argument("--delay-ms", type=int, default=DEFAULT_DELAY_MS,
@@ -106,7 +108,7 @@ def options_from_args(args) -> LiveOptions:
         delay_ms=args.delay_ms, fps=args.fps, vmc=None if args.no_vmc else args.vmc,
         vmc_bundle=not args.vmc_no_bundle, ws=ws, allow_origin=args.allow_origin,
         token=access_token(ws, args.token), reconnect=args.reconnect,
-        record=args.record, log=args.log, seed=args.seed, threads=args.threads, duration_s=args.duration_s,
+        record=args.record, log=args.log, seed=args.seed, variety=args.variety, threads=args.threads, duration_s=args.duration_s,
         quiet=args.quiet, motion_stats=args.stats)
 
 

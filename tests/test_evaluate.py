@@ -171,6 +171,13 @@ def test_cli_json_and_table(result, eval_dataset, tiny_checkpoint, capsys):
     for name in ("ground_truth", "unmatched", "mean_pose", "streaming_100ms", "streaming_1000ms_no_prediction"):
         assert name in table
     assert "FGD" in table and "FGDup" in table and "MAJE cm" in table and "NS m/s" in table
+    # --variety 0: every seed draws the prior's mean, so two seeds make one motion
+    assert main(["eval", "--checkpoint", str(tiny_checkpoint), "--data", str(eval_dataset), "--seeds", "2",
+                 "--max-clips", "1", "--jobs", "1", "--extractor-steps", STEPS, "--quick", "--variety", "0"]) == 0
+    table = capsys.readouterr().out
+    row = next(ln.split() for ln in table.splitlines() if ln.startswith("streaming_50ms "))
+    assert "variety 0" in table.splitlines()[0] and float(row[5]) < 1e-3, table
+    assert result["systems"]["streaming_50ms"]["diversity_cm"] > 0.1    # the default differs
 
 
 def test_errors_exit_2_with_one_line(eval_dataset, tiny_checkpoint, tmp_path, capsys):
@@ -185,7 +192,8 @@ def test_errors_exit_2_with_one_line(eval_dataset, tiny_checkpoint, tmp_path, ca
                  ["--data", eval_dataset, "--checkpoint", bad],
                  ["--data", eval_dataset, "--checkpoint", tiny_checkpoint, "--lookahead-ms", "70"],
                  ["--data", eval_dataset, "--checkpoint", tiny_checkpoint, "--offline-checkpoint", tiny_checkpoint],
-                 ["--data", eval_dataset, "--checkpoint", tiny_checkpoint, "--seeds", "0"]):
+                 ["--data", eval_dataset, "--checkpoint", tiny_checkpoint, "--seeds", "0"],
+                 ["--data", eval_dataset, "--checkpoint", tiny_checkpoint, "--variety", "nan"]):
         assert main(["eval", *map(str, args)]) == 2, args
         err = capsys.readouterr().err.strip()
         assert err.startswith("bodyformer: error: ") and len(err.splitlines()) == 1, (args, err)

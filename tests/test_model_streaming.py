@@ -210,6 +210,27 @@ def test_same_seed_same_motion_other_seed_other_motion():
     assert np.abs(a - c).max() > 1e-3
 
 
+def test_variety_shrinks_each_draw_toward_the_prior_mean_and_zero_makes_every_seed_alike():
+    """--variety v: eta = mu + v * sigma * n, the same n for the same seed; at 0 two seeds give one
+    motion, and the streaming generator draws as `generate` does at every variety."""
+    m = tiny_model()
+    mu, _ = m.prior_params()
+    full = m.sample_prior(torch.Generator().manual_seed(3), 2)
+    half = m.sample_prior(torch.Generator().manual_seed(3), 2, scale=0.5)
+    torch.testing.assert_close(half - mu, 0.5 * (full - mu))
+    speech, modes, tprime = inputs(40)
+    a = generate(m, speech, modes, tprime, seed=1, variety=0.0)
+    b = generate(m, speech, modes, tprime, seed=2, variety=0.0)
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    c = generate(m, speech, modes, tprime, seed=1, variety=0.5)
+    d = generate(m, speech, modes, tprime, seed=2, variety=0.5)
+    e = generate(m, speech, modes, tprime, seed=2, variety=1.0)
+    assert np.abs(c - d).max() > 1e-3 and not np.allclose(d, e, atol=1e-4)
+    g = StreamingGenerator(m, lookahead_frames=1, seed=2, variety=0.5)
+    got = g.push_chunk(speech, modes, tprime) + g.finish()
+    np.testing.assert_allclose(np.stack([p for _, p in sorted(got, key=lambda x: x[0])]), d, atol=1e-4)
+
+
 def test_eta_is_drawn_at_start_and_every_ns_to_ss_change():
     modes = [0, 0, 1, 1, 2, 0, 2, 0, 0, 1]
     assert eta_draw_frames(modes).nonzero()[0].tolist() == [0, 2, 6, 9]

@@ -43,7 +43,8 @@ def test_synth_errors_are_one_sentence(tiny_checkpoint, tmp_path):
     for args in ([short, "--checkpoint", tiny_checkpoint, "-o", tmp_path / "o.bvh"],
                  [notwav, "--checkpoint", tiny_checkpoint, "-o", tmp_path / "o.bvh"],
                  [tmp_path / "missing.wav", "--checkpoint", tiny_checkpoint, "-o", tmp_path / "o.bvh"],
-                 [short, "--checkpoint", bad_ckpt, "-o", tmp_path / "o.bvh"]):
+                 [short, "--checkpoint", bad_ckpt, "-o", tmp_path / "o.bvh"],
+                 [short, "--checkpoint", tiny_checkpoint, "-o", tmp_path / "o.bvh", "--variety", "-0.5"]):
         r = synth(*args)
         assert r.returncode == 2, (args, r.stderr)
         assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
