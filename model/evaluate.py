@@ -53,7 +53,10 @@ Metrics (model/metrics.py; positions in metres at 20 fps):
     diversity_cm   mean joint distance between motions of two seeds (models only)
     beat_alignment kinematic beats vs audio onsets (Li et al. 2021), mean over kinematic beats
     semantics      gesture-semantics rate with its chance level (semantics_rate; null when the corpus
-                   semantics measure is not available or the split has no lexicon words)
+                   semantics measure is not available or the split has no lexicon words), its 95 %
+                   interval by resampling the clips (semantics_interval95: the seeds of a clip stay
+                   together, so it holds both the clips' and the seeds' spread) and the rate per
+                   gesture class of the word (semantics_per_class)
 """
 from __future__ import annotations
 
@@ -424,6 +427,8 @@ class Semantics:
             return None
         hits = events = 0
         out = None
+        by_clip: dict[str, list[int]] = {}
+        by_class: dict[str, list[float]] = {}
         n_seeds = max(len(c.motions.get(system, [])) for c in clips)
         for seed in range(n_seeds):
             motions = {c.name: (decoder.clip(c.motions[system][seed]).positions_m(), self.joint_names)
@@ -432,10 +437,23 @@ class Semantics:
             if out["n"]:
                 hits += out["rate"] * out["n"]
                 events += out["n"]
+            for name, c in out["per_clip"].items():
+                acc = by_clip.setdefault(name, [0, 0])
+                acc[0] += c["hits"]
+                acc[1] += c["n"]
+            for name, c in out["per_class"].items():
+                acc = by_class.setdefault(name, [0.0, 0])
+                acc[0] += c["rate"] * c["n"]
+                acc[1] += c["n"]
         if not events:
             return None
+        from bodyformer.model.metrics import clip_bootstrap_interval
+
+        counts = list(by_clip.values())
+        interval = clip_bootstrap_interval([h for h, _ in counts], [n for _, n in counts])
         return {"rate": hits / events, "events": int(events), "chance": out["chance"],
-                "majority_rate": out["majority_rate"]}
+                "majority_rate": out["majority_rate"], "interval95": list(interval),
+                "per_class": {name: round(h / n, 4) for name, (h, n) in sorted(by_class.items())}}
 
 
 def semantics_rate(clips: list[EvalClip], system: str, decoder, dataset: Path, split: str = "test") -> dict | None:
@@ -684,6 +702,8 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
         sem = semantics.rate(clips, name, decoder)
         scores["semantics_rate"] = None if sem is None else sem["rate"]
         scores["semantics_events"] = 0 if sem is None else sem["events"]
+        scores["semantics_interval95"] = None if sem is None else sem["interval95"]
+        scores["semantics_per_class"] = None if sem is None else sem["per_class"]
         if sem is not None:
             sem_summary.update(chance=sem["chance"], majority_rate=sem["majority_rate"])
         spec = next((s for s in systems if s.name == name), None)
@@ -775,6 +795,11 @@ def format_table(result: dict) -> str:
               f"gesture semantics (sem): chance {_fmt(sem['chance'])}, always-commonest-class "
               f"{_fmt(sem['majority_rate'])}" if sem["chance"] is not None
               else f"gesture semantics (sem): not available ({sem['note'] or 'no lexicon words in the split'})"]
+    intervals = [f"{name} {r['semantics_interval95'][0]:.2f}-{r['semantics_interval95'][1]:.2f}"
+                 for name, r in systems.items()
+                 if r.get("kind") == "model" and r.get("semantics_interval95") is not None]
+    if intervals:
+        lines.append("sem 95 % interval, resampling clips: " + "; ".join(intervals))
     spot = result.get("keyword_spotter")
     if spot:
         lines.append(f"keyword spotter: names the class of {100 * spot['rate']:.0f} % of {spot['words']} lexicon words "

@@ -14,6 +14,8 @@ second; pose vectors are (F, D). Every function here is deterministic and has no
 - beat_alignment: the beat-align score (Li et al. 2021): for every kinematic beat (local
   minimum of the summed joint speed), exp(-d² / 2σ²) with d the distance to the nearest
   audio onset; the mean over kinematic beats.
+- clip_bootstrap_interval: a percentile interval of a rate pooled over clips (hits / events),
+  resampling whole clips, the independent unit (a clip's windows share its voice and its text).
 """
 from __future__ import annotations
 
@@ -148,3 +150,20 @@ def beat_alignment(motion_beats: np.ndarray, onsets: np.ndarray, fps: float = 20
         return 0.0
     d_s = np.abs(np.asarray(motion_beats)[:, None] - np.asarray(onsets)[None, :]).min(1) / fps
     return float(np.exp(-(d_s ** 2) / (2 * sigma_s ** 2)).mean())
+
+
+def clip_bootstrap_interval(hits, events, level: float = 0.95, draws: int = 2000,
+                            seed: int = 0) -> tuple[float, float] | None:
+    """(low, high) of sum(hits) / sum(events) over clips drawn with replacement, `draws` times;
+    hits[i] and events[i] are clip i's counts (seeds summed). None without events."""
+    hits = np.asarray(hits, np.float64)
+    events = np.asarray(events, np.float64)
+    if events.sum() <= 0:
+        return None
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, len(events), size=(draws, len(events)))
+    n = events[pick].sum(1)
+    rates = hits[pick].sum(1)[n > 0] / n[n > 0]
+    tail = 100 * (1 - level) / 2
+    low, high = np.percentile(rates, [tail, 100 - tail])
+    return float(low), float(high)

@@ -57,6 +57,9 @@ def test_ground_truth_rate_is_far_above_chance_and_unmatched_is_not(tmp_path):
         r = semantics_rate(ds, split=split, templates=templates)
         gt_hits += r["rate"] * r["n"]
         gt_n += r["n"]
+        per_clip = r["per_clip"].values()                 # what eval's interval resamples
+        assert sum(c["n"] for c in per_clip) == r["n"]
+        assert sum(c["hits"] for c in per_clip) == pytest.approx(r["rate"] * r["n"])
         chance.append(r["chance"])
         # Unmatched: every clip's motion replaced by another clip's (shifted by 5 s).
         names = sorted(p.stem for p in (ds / "bvh").glob(f"{split}_*.bvh"))

@@ -68,3 +68,16 @@ def test_beat_alignment_perfect_and_far():
     assert far < 1e-4
     speed = np.array([3, 2, 1, 2, 3, 2, 1, 2, 3], float)
     assert list(metrics.kinematic_beats(speed)) == [2, 6]
+
+
+def test_the_clip_bootstrap_interval_holds_the_rate_and_widens_with_the_clips_spread():
+    from bodyformer.model.metrics import clip_bootstrap_interval
+    even = clip_bootstrap_interval([3] * 12, [10] * 12)              # every clip at 0.3
+    assert even == pytest.approx((0.3, 0.3))
+    hits, events = [0, 10, 1, 9, 2, 8, 0, 10, 1, 9, 2, 8], [10] * 12  # the same 0.5, clips far apart
+    low, high = clip_bootstrap_interval(hits, events)
+    assert low < 0.5 < high and high - low > 0.2
+    mild = clip_bootstrap_interval([4, 6] * 6, [10] * 12)
+    assert mild[0] < 0.5 < mild[1] and mild[1] - mild[0] < high - low
+    assert clip_bootstrap_interval(hits, events) == (low, high)      # seeded: the same every run
+    assert clip_bootstrap_interval([0, 0], [0, 0]) is None

@@ -157,6 +157,7 @@ def semantics_rate(dataset, motions: dict | None = None, split: str = "test",
     known = set(templates.labels)
     hits, total = 0, 0
     per_class: dict[str, list[int]] = {}
+    per_clip: dict[str, list[int]] = {}
     confusion: dict[str, dict[str, int]] = {}
     for name in _clips(dataset, split):
         if motions is None:
@@ -173,6 +174,9 @@ def semantics_rate(dataset, motions: dict | None = None, split: str = "test",
             ok = int(guess == t.gesture_class)
             hits += ok
             total += 1
+            per_clip.setdefault(name, [0, 0])
+            per_clip[name][0] += ok
+            per_clip[name][1] += 1
             per_class.setdefault(t.gesture_class, [0, 0])
             per_class[t.gesture_class][0] += ok
             per_class[t.gesture_class][1] += 1
@@ -186,5 +190,6 @@ def semantics_rate(dataset, motions: dict | None = None, split: str = "test",
         "chance": 1.0 / n_classes if n_classes else float("nan"),
         "majority_rate": majority / total if total else float("nan"),
         "per_class": {c: {"rate": v[0] / v[1], "n": v[1]} for c, v in sorted(per_class.items())},
+        "per_clip": {c: {"hits": v[0], "n": v[1]} for c, v in per_clip.items()},
         "confusion": confusion,
     }
