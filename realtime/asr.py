@@ -437,6 +437,7 @@ class AsrWorker:
         self._logged = False
         self.stats = AsrStats()
         self._thread: threading.Thread | None = None
+        self.stuck = False     # after stop: the thread had not left the backend in time
 
     def start(self) -> "AsrWorker":
         self._thread = threading.Thread(target=self._run, name=f"asr-{self.backend.name}", daemon=True)
@@ -513,6 +514,7 @@ class AsrWorker:
             self._cv.notify()
         if self._thread is not None:
             self._thread.join(timeout_s)
+            self.stuck = self._thread.is_alive()       # still inside the backend after timeout_s
             self._thread = None
         if flush and self._down_for <= 0:
             try:

@@ -96,6 +96,13 @@ def _child(name, vosk_model, whisper_model, pca_state, inbox, outbox, max_backlo
         s = worker.stats
         outbox.put(("stats", s.processed_s, s.dropped_s, s.errors, s.last_error))
     worker.stop(flush=False, timeout_s=2.0)
+    if worker.stuck:
+        # the recogniser thread is still inside Whisper (a slow CPU): a normal exit would run the
+        # native library's destructors under it and abort with "terminate called without an
+        # active exception" on the user's terminal; leave at once, once what was said is sent
+        outbox.close()
+        outbox.join_thread()
+        os._exit(0)
 
 
 class ProcessAsr:

@@ -616,7 +616,8 @@ def _engine_options(args, seconds: float):
     return LiveOptions(input=str(path), loop=True, duration_s=float(seconds), checkpoint=args.checkpoint,
                        lookahead_ms=args.lookahead_ms,
                        delay_ms=DEFAULT_DELAY_MS if args.delay_ms is None else args.delay_ms,
-                       fps=args.fps, asr=args.asr, quiet=True, threads=1)
+                       fps=args.fps, asr=args.asr, quiet=True, threads=1,
+                       wait_for_asr=False)   # start-up measured as a microphone starts: poses first
 
 
 def bench_live(args, seconds: float, n_clients: int, n_stalled: int, kind: str) -> dict:

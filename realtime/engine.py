@@ -38,6 +38,7 @@ DEFAULT_DELAY_MS = 150
 STATS_INTERVAL_NS = 1_000_000_000
 LATENCY_WINDOW = 400
 KEPT_WORDS = 1000      # recognised words kept for inspection; counts and lags cover every word
+ASR_LOAD_TIMEOUT_S = 120.0   # a WAV replay waits this long at most for the recogniser to load
 
 
 @dataclass
@@ -66,6 +67,7 @@ class LiveOptions:
     variety: float = DEFAULT_VARIETY         # seeds' spread (model/variety.py)
     threads: int = 1
     duration_s: float | None = None
+    wait_for_asr: bool | None = None         # None: a WAV waits for the recogniser to load, a microphone not
     quiet: bool = False
     motion_stats: bool = False     # measure joint speed while speaking vs not (live --stats)
 
@@ -193,6 +195,7 @@ class Engine:
         self.words: deque[dict] = deque(maxlen=KEPT_WORDS)     # the last recognised words
         self.words_total = 0
         self.word_lag_ms = Histogram()                         # emission - word end, every word
+        self.pose_ready_ms = Histogram()                       # pose in hand - its pts (capture), ms
         self._cv = threading.Condition()
         self._stop = threading.Event()
         self._stop_requested = threading.Event()   # SIGTERM: finish cleanly at the next chunk
@@ -227,6 +230,7 @@ class Engine:
         # word models load in the background so the first pose does not wait for them
         asr_words = not opts.transcript and opts.asr != "none"
         self.pipeline = FramePipeline(self.ckpt, self.lookahead, seed=opts.seed, variety=opts.variety,
+                                      use_words=bool(opts.transcript) or opts.asr != "none",
                                       defer_words=asr_words and opts.asr_in_process,
                                       external_words=asr_words and not opts.asr_in_process,
                                       keep_vad_log=False)
@@ -299,9 +303,36 @@ class Engine:
             self.close()
             raise
 
+    def _wait_for_recogniser(self) -> None:
+        """A WAV replay starts once the recogniser process is ready: a file can wait, and on a slow
+        machine its first seconds of words would otherwise be lost (the child drops a backlog over
+        2 s). A microphone never waits: poses come from the audio at once, words join when ready."""
+        wait = self.opts.wait_for_asr
+        if wait is None:
+            wait = self.opts.input != "mic"
+        if not wait or self.asr is None or self.opts.asr_in_process:
+            return
+        t0 = time.monotonic()
+        said = False
+        while not self.asr.ready and not self._stop_requested.is_set():
+            self._take_words()                         # "ready", or the child's error as a UserError
+            if self.asr.ready:
+                break
+            if time.monotonic() - t0 > ASR_LOAD_TIMEOUT_S:
+                print_err(f"bodyformer: the speech recogniser did not load in {ASR_LOAD_TIMEOUT_S:.0f} s; "
+                          "starting without its words until it does")
+                return
+            if not said and not self.opts.quiet and time.monotonic() - t0 > 1.0:
+                print_err(f"waiting for the speech recogniser ({self.opts.asr}) to load ...")
+                said = True
+            time.sleep(0.05)
+        if said:
+            print_err(f"speech recogniser ready after {time.monotonic() - t0:.1f} s")
+
     def _run(self) -> dict:
         from bodyformer.realtime.sources import MicSource
 
+        self._wait_for_recogniser()
         playout = None
         if not self.opts.fast:
             playout = threading.Thread(target=self._playout_loop, name="playout", daemon=True)
@@ -491,6 +522,7 @@ class Engine:
                 self._send_ws(pose, now, now, False)
                 self._send_vmc(pose, now, now, False)
                 continue
+            self.pose_ready_ms.add((self.clock.now_ns() - pts_ns) / 1e6)
             with self._cv:
                 self.ws_sched.offer(pose)
                 self.vmc_sched.offer(pose)
@@ -601,6 +633,14 @@ class Engine:
             "first_pose_s": (self.first_pose_ns - self.started_ns) / 1e9 if self.first_pose_ns else None,
             "words": self.words_total,
         }
+        if not self.opts.fast:
+            from bodyformer.realtime.playout import suggested_delay_ms
+
+            ready = histogram_percentiles(self.pose_ready_ms)
+            out["pose_ready_ms"] = ready
+            out["suggested_delay_ms"] = suggested_delay_ms(
+                None if self.pose_ready_ms.count == 0 else ready["p99"], self.opts.delay_ms,
+                ws["underruns"], ws["sent"])
         if self.speed_meter is not None:
             out["speaking_speed"] = self.speed_meter.result()
         if self.vmc is not None:
@@ -627,6 +667,10 @@ def format_summary(s: dict) -> str:
         lines.append(f"latency capture->send (VMC at {s['vmc']['fps']} fps): p50 {v['p50']:.1f} ms, "
                      f"p95 {v['p95']:.1f} ms; underruns {s['vmc']['underruns']}")
         lines.append(f"set OBS's audio sync offset to about {round(lat['p50'])} ms so voice and gestures line up")
+        if s.get("suggested_delay_ms"):
+            lines.append(f"{s['underruns']} of {s['frames']} poses were not ready in time: on this machine a pose is "
+                         f"ready {s['pose_ready_ms']['p99']:.0f} ms after capture (p99); "
+                         f"--delay-ms {s['suggested_delay_ms']} would cover it")
     lines.append(f"model compute: {s['rtf_model']:.3f} s per second of audio; memory {s['rss_mb']:.0f} MB")
     if "speaking_speed" in s:
         r = s["speaking_speed"]

@@ -22,6 +22,10 @@ Conventions:
 - The scheduler starts at the first offered frame (or ``start(frame, pts_ns)``) and never
   sends a tick before it.
 
+- The delay must cover the time a pose takes to be made (capture of its first sample to the pose
+  in hand: its frame, the lookahead, the compute). ``suggested_delay_ms`` turns the measured p99
+  of that time into the delay a run with too many underruns should have used.
+
 ``PlayoutScheduler`` is a pure state machine: ``offer()`` poses in, ``poll(now_ns)`` output frames
 out, ``next_send_ns()`` for when to wake up. No threads, no clock reads.
 """
@@ -37,6 +41,17 @@ from bodyformer.model.motion.rotations import quat_slerp
 MODEL_FPS = 20
 FRAME_NS = 1_000_000_000 // MODEL_FPS
 OUTPUT_FPS = (20, 30, 60)
+UNDERRUN_HINT_FRACTION = 0.01   # above 1 % of ticks held, a run says what delay would have covered it
+DELAY_MARGIN_MS = 10.0
+
+
+def suggested_delay_ms(ready_p99_ms: float | None, delay_ms: int, underruns: int, ticks: int) -> int | None:
+    """The --delay-ms that covers the p99 of capture-to-pose time with a margin, rounded up to 10 ms,
+    when more than UNDERRUN_HINT_FRACTION of the ticks were underruns and it exceeds delay_ms; else None."""
+    if ready_p99_ms is None or ticks <= 0 or underruns <= UNDERRUN_HINT_FRACTION * ticks:
+        return None
+    want = int(math.ceil((ready_p99_ms + DELAY_MARGIN_MS) / 10.0) * 10)
+    return want if want > delay_ms else None
 
 
 @dataclass

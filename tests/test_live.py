@@ -192,3 +192,94 @@ def test_a_slow_end_of_stream_sends_no_pose_past_the_last_frame(tiny_dataset, ti
         engine.close()
     assert summary["frames"] == 40 and read_bvh(tmp_path / "two.bvh").motion.shape[0] == 40
     assert engine.ws_stats.sent == 40 and engine.ws_stats.underruns >= 1
+
+
+class _SlowToLoadAsr:
+    """ProcessAsr's shape, ready after `polls` polls; records when audio came (sans recogniser)."""
+
+    def __init__(self, polls):
+        from bodyformer.realtime.asr_process import ProcessAsrStats
+        self.polls_left, self.ready, self.predicted_empty = polls, False, None
+        self.stats = ProcessAsrStats()
+        self.submitted_before_ready = self.submitted = 0
+
+    def poll(self):
+        self.polls_left -= 1
+        self.ready = self.ready or self.polls_left <= 0
+        return []
+
+    def submit(self, audio, capture_ns):
+        self.submitted += 1
+        self.submitted_before_ready += int(not self.ready)
+
+    def stop(self, timeout_s=3.0, flush=True):
+        return []
+
+
+@pytest.mark.parametrize("input_is_wav", [True, False])
+def test_a_wav_replay_waits_for_the_recogniser_and_a_microphone_does_not(tiny_dataset, tiny_checkpoint,
+                                                                         tmp_path, input_is_wav):
+    """A file can wait: its words would otherwise be dropped while a slow machine loads Whisper.
+    (The microphone case is the same WAV with the microphone's policy, wait_for_asr=False.)"""
+    from bodyformer.realtime.engine import Engine, LiveOptions
+
+    audio, sr = read_wav(tiny_dataset / "wav" / "clip00.wav")
+    wav = tmp_path / "one.wav"
+    write_wav(wav, audio[:sr], sr)
+    engine = Engine(LiveOptions(input=str(wav), checkpoint=str(tiny_checkpoint), asr="none", vmc=None,
+                                ws=None, quiet=True, wait_for_asr=None if input_is_wav else False))
+    try:
+        engine.setup()
+        engine.asr = fake = _SlowToLoadAsr(polls=30)     # ~1.5 s of polling at 50 ms
+        summary = engine.run()
+    finally:
+        engine.close()
+    assert summary["frames"] == 20 and fake.submitted == 50            # 1 s in 20 ms chunks
+    if input_is_wav:
+        assert fake.submitted_before_ready == 0
+    else:
+        assert fake.submitted_before_ready > 0
+
+
+def test_a_machine_too_slow_for_the_delay_is_told_the_delay_that_would_do(tiny_dataset, tiny_checkpoint,
+                                                                          tmp_path):
+    """Poses made late (here: every chunk's compute slowed) are underruns; the summary measures how
+    long after capture the poses were ready and names the --delay-ms that covers its p99."""
+    from bodyformer.realtime.engine import Engine, LiveOptions, format_summary
+
+    audio, sr = read_wav(tiny_dataset / "wav" / "clip00.wav")
+    wav = tmp_path / "one.wav"
+    write_wav(wav, audio[:sr], sr)
+    engine = Engine(LiveOptions(input=str(wav), checkpoint=str(tiny_checkpoint), asr="none",
+                                vmc=None, ws=None, quiet=True))
+    try:
+        engine.setup()
+        push = engine.pipeline.push_audio
+
+        def slow_push(chunk):
+            poses = push(chunk)
+            if poses:
+                time.sleep(0.25)                    # each pose 250 ms late: 150 ms cannot cover it
+            return poses
+        engine.pipeline.push_audio = slow_push
+        summary = engine.run()
+    finally:
+        engine.close()
+    ready = summary["pose_ready_ms"]
+    assert summary["underruns"] > 0.5 * summary["frames"] and ready["p50"] > 250
+    assert summary["suggested_delay_ms"] >= ready["p99"] and summary["suggested_delay_ms"] % 10 == 0
+    assert f"--delay-ms {summary['suggested_delay_ms']} would cover it" in format_summary(summary)
+
+
+def test_live_without_a_recogniser_is_audio_only_as_synth_no_words(tiny_dataset, tiny_checkpoint, tmp_path):
+    """--asr none loads no word models (MiniLM took 10 s of a slow machine's start) and moves as
+    `synth --no-words` does."""
+    wav = tiny_dataset / "wav" / "clip02.wav"
+    live = bf("live", "--input", wav, "--asr", "none", "--fast", "--no-vmc", "--no-ws", "--seed", 2,
+              "--checkpoint", tiny_checkpoint, "--record", tmp_path / "live.bvh", "--quiet")
+    assert live.returncode == 0, live.stderr
+    synth = bf("synth", wav, "--no-words", "--streaming", "--seed", 2, "--checkpoint", tiny_checkpoint,
+               "-o", tmp_path / "synth.bvh")
+    assert synth.returncode == 0, synth.stderr
+    a, b = read_bvh(tmp_path / "live.bvh").motion, read_bvh(tmp_path / "synth.bvh").motion
+    assert a.shape == b.shape and np.abs(a - b).max() <= 1e-4

@@ -123,3 +123,12 @@ def test_nothing_is_sent_before_the_first_pose_and_a_late_poll_catches_up_in_ord
     assert [o.frame for o in outs] == [0, 1, 2, 3, 4]
     with pytest.raises(ValueError):
         PlayoutScheduler(DELAY_NS, out_fps=25)
+
+
+def test_the_suggested_delay_covers_the_p99_only_when_underruns_were_many():
+    from bodyformer.realtime.playout import suggested_delay_ms
+    assert suggested_delay_ms(336.3, 150, underruns=262, ticks=314) == 350      # p99 + 10 ms, up to 10
+    assert suggested_delay_ms(140.0, 150, underruns=262, ticks=314) is None     # the delay was enough
+    assert suggested_delay_ms(336.3, 150, underruns=3, ticks=314) is None       # under 1 %: no advice
+    assert suggested_delay_ms(None, 150, underruns=10, ticks=20) is None        # nothing measured
+    assert suggested_delay_ms(200.0, 150, underruns=0, ticks=0) is None
