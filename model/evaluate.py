@@ -44,6 +44,8 @@ Metrics (model/metrics.py; positions in metres at 20 fps):
                    hips in the hips' frame, with its own extractor (DATASET/fgd-extractor-upper.pt):
                    the corpus draws each clip's stance independently of its speech, and the stance is
                    most of the full-body per-clip number (docs/RESULTS.md, "Where the motion is off")
+    fgd_vs         (models) the mean per-clip FGD and FGDup over Unmatched's and mean pose's on the same
+                   clips ("fgd_upper/unmatched", ...): the ratio and its 95 % interval resampling clips
     maje_cm        mean absolute joint error against ground truth, cm
     velocity       per mode NS/SS/LS (causal modes of the clip's audio): mean ± std of the summed joint
                    speed, m/s (paper Table 1, Decision 19), always shown beside ground truth's
@@ -480,6 +482,7 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
     from bodyformer.model import metrics as M
 
     fgd, fgd_upper, maje, maje_w, div, div_w = [], [], [], [], [], []
+    fgd_by_clip, fgd_upper_by_clip = [], []      # each clip's mean over seeds (for the intervals)
     feats, speeds, modes = [], [], []
     beat_sum = beat_n = 0.0
     for clip in clips:
@@ -488,8 +491,11 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
         positions = [d.positions_m() for d in decoded]
         if upper is not None:
             view, upper_extractor = upper
-            fgd_upper += [frechet(upper_extractor.features(view.of_clip(d, pos)), gt_upper)
-                          for d, pos in zip(decoded, positions)]
+            mine = [frechet(upper_extractor.features(view.of_clip(d, pos)), gt_upper)
+                    for d, pos in zip(decoded, positions)]
+            fgd_upper += mine
+            fgd_upper_by_clip.append(_mean(mine))
+        first = len(fgd)
         for pos in positions:
             f = extractor.features(pos)
             feats.append(f)
@@ -506,6 +512,7 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
             for j in range(i + 1, len(positions)):
                 div.append(M.diversity_cm(positions[i], positions[j]))
                 div_w.append(len(positions[i]))
+        fgd_by_clip.append(_mean(fgd[first:]))
     all_gt = np.concatenate([gt_cache[c.name][1] for c in clips])
     return {
         "fgd": _mean(fgd),
@@ -517,7 +524,27 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
         "diversity_cm": _mean(div, div_w),
         "beat_alignment": beat_sum / beat_n if beat_n else 0.0,
         "beats": int(beat_n),
+        "_per_clip": {"fgd": fgd_by_clip, "fgd_upper": fgd_upper_by_clip if upper is not None else None},
     }
+
+
+def fgd_against_baselines(results: dict, per_clip: dict) -> None:
+    """Each model system's mean per-clip FGD and FGDup over Unmatched's and mean pose's on the
+    same clips, with a 95 % interval resampling the clips (`fgd_vs` in its results)."""
+    from bodyformer.model.metrics import clip_bootstrap_interval
+
+    for name, r in results.items():
+        if r["kind"] != "model":
+            continue
+        r["fgd_vs"] = {}
+        for key in ("fgd", "fgd_upper"):
+            for base in ("unmatched", "mean_pose"):
+                mine, theirs = per_clip[name][key], per_clip[base][key]
+                if not mine or not theirs or None in mine or None in theirs or sum(theirs) <= 0:
+                    continue
+                interval = clip_bootstrap_interval(mine, theirs)
+                r["fgd_vs"][f"{key}/{base}"] = {"ratio": sum(mine) / sum(theirs),
+                                                 "interval95": list(interval) if interval else None}
 
 
 def frechet(feat_a: np.ndarray, feat_b: np.ndarray) -> float | None:
@@ -694,11 +721,13 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
         described["offline"] = "offline (paper) model: whole-clip bidirectional masks, every word on its frames"
     semantics = Semantics(dataset, split, decoder.skeleton.names)
     results = {}
+    per_clip = {}
     sem_summary = {"available": semantics.available, "note": semantics.note, "chance": None,
                    "majority_rate": None}
     for name in described:
         scores = score_system(name, clips, decoder, extractor, gt_cache,
                               (upper, upper_extractor) if upper_extractor else None)
+        per_clip[name] = scores.pop("_per_clip")
         sem = semantics.rate(clips, name, decoder)
         scores["semantics_rate"] = None if sem is None else sem["rate"]
         scores["semantics_events"] = 0 if sem is None else sem["events"]
@@ -713,6 +742,7 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
                          "seeds": seeds if name not in BASELINES else 1, **scores}
     for name in BASELINES:
         results[name]["diversity_cm"] = None
+    fgd_against_baselines(results, per_clip)
     return {
         "data": str(dataset), "split": split, "tts": tts, "clips": [c.name for c in clips],
         "audio_s": float(sum(len(c.audio) for c in clips) / 16000), "frames": int(sum(c.frames for c in clips)),
@@ -800,6 +830,18 @@ def format_table(result: dict) -> str:
                  if r.get("kind") == "model" and r.get("semantics_interval95") is not None]
     if intervals:
         lines.append("sem 95 % interval, resampling clips: " + "; ".join(intervals))
+    against = []
+    for name, r in systems.items():
+        vs = r.get("fgd_vs") or {}
+        parts = [f"{label} {vs[k]['ratio']:.2f} ({vs[k]['interval95'][0]:.2f}-{vs[k]['interval95'][1]:.2f})"
+                 for k, label in (("fgd_upper/unmatched", "FGDup/Unmatched"), ("fgd_upper/mean_pose", "FGDup/mean pose"),
+                                  ("fgd/unmatched", "FGD/Unmatched"), ("fgd/mean_pose", "FGD/mean pose"))
+                 if k in vs and vs[k]["interval95"]]
+        if parts:
+            against.append(f"{name}: " + ", ".join(parts))
+    if against:
+        lines.append("per-clip FGD over the baselines' on the same clips, 95 % interval resampling clips:")
+        lines += ["  " + a for a in against]
     spot = result.get("keyword_spotter")
     if spot:
         lines.append(f"keyword spotter: names the class of {100 * spot['rate']:.0f} % of {spot['words']} lexicon words "

@@ -14,8 +14,9 @@ second; pose vectors are (F, D). Every function here is deterministic and has no
 - beat_alignment: the beat-align score (Li et al. 2021): for every kinematic beat (local
   minimum of the summed joint speed), exp(-d² / 2σ²) with d the distance to the nearest
   audio onset; the mean over kinematic beats.
-- clip_bootstrap_interval: a percentile interval of a rate pooled over clips (hits / events),
-  resampling whole clips, the independent unit (a clip's windows share its voice and its text).
+- clip_bootstrap_interval: a percentile interval of a ratio of sums over clips (a rate: hits /
+  events; a system's mean per-clip FGD over a baseline's), resampling whole clips, the independent
+  unit (a clip's windows share its voice and its text).
 """
 from __future__ import annotations
 
@@ -155,7 +156,8 @@ def beat_alignment(motion_beats: np.ndarray, onsets: np.ndarray, fps: float = 20
 def clip_bootstrap_interval(hits, events, level: float = 0.95, draws: int = 2000,
                             seed: int = 0) -> tuple[float, float] | None:
     """(low, high) of sum(hits) / sum(events) over clips drawn with replacement, `draws` times;
-    hits[i] and events[i] are clip i's counts (seeds summed). None without events."""
+    hits[i] and events[i] are clip i's numbers (seeds summed or averaged alike). None when the
+    denominators sum to nothing."""
     hits = np.asarray(hits, np.float64)
     events = np.asarray(events, np.float64)
     if events.sum() <= 0:

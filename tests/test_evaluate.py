@@ -77,6 +77,11 @@ def test_every_system_and_field_is_there(result):
         if r["kind"] == "model":
             assert r["diversity_cm"] > 0, name                        # two seeds, two motions
             assert r["seeds"] == 2 and r["lookahead_ms"] in (50, 1000)
+            # per-clip FGD over each baseline's on the same clips: the ratio of the means, and an
+            # interval over the clips that holds it
+            vs = r["fgd_vs"]["fgd/mean_pose"]
+            assert vs["ratio"] == pytest.approx(r["fgd"] / result["systems"]["mean_pose"]["fgd"], rel=1e-6)
+            assert vs["interval95"][0] <= vs["ratio"] <= vs["interval95"][1], (name, vs)
         else:
             assert r["diversity_cm"] is None
     assert result["clips"] == ["clip01", "clip02"]
