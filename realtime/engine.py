@@ -319,7 +319,7 @@ class Engine:
             if self.asr.ready:
                 break
             if time.monotonic() - t0 > ASR_LOAD_TIMEOUT_S:
-                print_err(f"bodyformer: the speech recogniser did not load in {ASR_LOAD_TIMEOUT_S:.0f} s; "
+                print_err(f"bodyformer: the speech recogniser did not load in {ASR_LOAD_TIMEOUT_S:g} s; "
                           "starting without its words until it does")
                 return
             if not said and not self.opts.quiet and time.monotonic() - t0 > 1.0:

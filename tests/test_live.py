@@ -283,3 +283,25 @@ def test_live_without_a_recogniser_is_audio_only_as_synth_no_words(tiny_dataset,
     assert synth.returncode == 0, synth.stderr
     a, b = read_bvh(tmp_path / "live.bvh").motion, read_bvh(tmp_path / "synth.bvh").motion
     assert a.shape == b.shape and np.abs(a - b).max() <= 1e-4
+
+
+def test_a_recogniser_that_never_loads_does_not_hold_a_wav_replay_for_ever(tiny_dataset, tiny_checkpoint,
+                                                                          tmp_path, monkeypatch, capsys):
+    from bodyformer.realtime import engine as engine_mod
+    from bodyformer.realtime.engine import Engine, LiveOptions
+
+    monkeypatch.setattr(engine_mod, "ASR_LOAD_TIMEOUT_S", 0.3)
+    audio, sr = read_wav(tiny_dataset / "wav" / "clip00.wav")
+    wav = tmp_path / "one.wav"
+    write_wav(wav, audio[:sr], sr)
+    engine = Engine(LiveOptions(input=str(wav), checkpoint=str(tiny_checkpoint), asr="none", vmc=None,
+                                ws=None, quiet=True))
+    try:
+        engine.setup()
+        engine.asr = fake = _SlowToLoadAsr(polls=10 ** 9)
+        summary = engine.run()
+    finally:
+        engine.close()
+    assert summary["frames"] == 20 and fake.submitted == 50 and not fake.ready
+    err = capsys.readouterr().err
+    assert "did not load in 0.3 s; starting without its words" in err, err
