@@ -427,7 +427,6 @@ class Semantics:
     def rate(self, clips: list[EvalClip], system: str, decoder) -> dict | None:
         if not self.available:
             return None
-        hits = events = 0
         out = None
         by_clip: dict[str, list[int]] = {}
         by_class: dict[str, list[float]] = {}
@@ -436,9 +435,6 @@ class Semantics:
             motions = {c.name: (decoder.clip(c.motions[system][seed]).positions_m(), self.joint_names)
                        for c in clips if seed < len(c.motions.get(system, []))}
             out = self.module.semantics_rate(self.dataset, motions, split=self.split, templates=self.templates)
-            if out["n"]:
-                hits += out["rate"] * out["n"]
-                events += out["n"]
             for name, c in out["per_clip"].items():
                 acc = by_clip.setdefault(name, [0, 0])
                 acc[0] += c["hits"]
@@ -447,11 +443,12 @@ class Semantics:
                 acc = by_class.setdefault(name, [0.0, 0])
                 acc[0] += c["rate"] * c["n"]
                 acc[1] += c["n"]
+        counts = list(by_clip.values())
+        hits, events = sum(h for h, _ in counts), sum(n for _, n in counts)
         if not events:
             return None
         from bodyformer.model.metrics import clip_bootstrap_interval
 
-        counts = list(by_clip.values())
         interval = clip_bootstrap_interval([h for h, _ in counts], [n for _, n in counts])
         return {"rate": hits / events, "events": int(events), "chance": out["chance"],
                 "majority_rate": out["majority_rate"], "interval95": list(interval),
@@ -476,9 +473,10 @@ def _mean(values, weights=None):
 
 
 def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache: dict,
-                 upper: tuple | None = None) -> dict:
-    """Every metric of one system over the clips (see the module docstring); `upper` is
-    (UpperBody, its extractor) for fgd_upper, or None."""
+                 upper: tuple | None = None) -> tuple[dict, dict]:
+    """Every metric of one system over the clips (see the module docstring), and each clip's FGD and
+    FGDup (mean over seeds, clip order; for fgd_against_baselines); `upper` is (UpperBody, its
+    extractor) for fgd_upper, or None."""
     from bodyformer.model import metrics as M
 
     fgd, fgd_upper, maje, maje_w, div, div_w = [], [], [], [], [], []
@@ -524,8 +522,7 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
         "diversity_cm": _mean(div, div_w),
         "beat_alignment": beat_sum / beat_n if beat_n else 0.0,
         "beats": int(beat_n),
-        "_per_clip": {"fgd": fgd_by_clip, "fgd_upper": fgd_upper_by_clip if upper is not None else None},
-    }
+    }, {"fgd": fgd_by_clip, "fgd_upper": fgd_upper_by_clip if upper is not None else None}
 
 
 def fgd_against_baselines(results: dict, per_clip: dict) -> None:
@@ -725,9 +722,8 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
     sem_summary = {"available": semantics.available, "note": semantics.note, "chance": None,
                    "majority_rate": None}
     for name in described:
-        scores = score_system(name, clips, decoder, extractor, gt_cache,
-                              (upper, upper_extractor) if upper_extractor else None)
-        per_clip[name] = scores.pop("_per_clip")
+        scores, per_clip[name] = score_system(name, clips, decoder, extractor, gt_cache,
+                                              (upper, upper_extractor) if upper_extractor else None)
         sem = semantics.rate(clips, name, decoder)
         scores["semantics_rate"] = None if sem is None else sem["rate"]
         scores["semantics_events"] = 0 if sem is None else sem["events"]

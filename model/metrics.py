@@ -153,19 +153,19 @@ def beat_alignment(motion_beats: np.ndarray, onsets: np.ndarray, fps: float = 20
     return float(np.exp(-(d_s ** 2) / (2 * sigma_s ** 2)).mean())
 
 
-def clip_bootstrap_interval(hits, events, level: float = 0.95, draws: int = 2000,
+def clip_bootstrap_interval(numerators, denominators, level: float = 0.95, draws: int = 2000,
                             seed: int = 0) -> tuple[float, float] | None:
-    """(low, high) of sum(hits) / sum(events) over clips drawn with replacement, `draws` times;
-    hits[i] and events[i] are clip i's numbers (seeds summed or averaged alike). None when the
-    denominators sum to nothing."""
-    hits = np.asarray(hits, np.float64)
-    events = np.asarray(events, np.float64)
-    if events.sum() <= 0:
+    """(low, high) of sum(numerators) / sum(denominators) over clips drawn with replacement, `draws`
+    times; entry i is clip i's (hits and events, seeds summed; or two systems' FGD, seeds averaged).
+    None when the denominators sum to nothing."""
+    num = np.asarray(numerators, np.float64)
+    den = np.asarray(denominators, np.float64)
+    if den.sum() <= 0:
         return None
     rng = np.random.default_rng(seed)
-    pick = rng.integers(0, len(events), size=(draws, len(events)))
-    n = events[pick].sum(1)
-    rates = hits[pick].sum(1)[n > 0] / n[n > 0]
+    pick = rng.integers(0, len(den), size=(draws, len(den)))
+    n = den[pick].sum(1)
+    rates = num[pick].sum(1)[n > 0] / n[n > 0]
     tail = 100 * (1 - level) / 2
     low, high = np.percentile(rates, [tail, 100 - tail])
     return float(low), float(high)

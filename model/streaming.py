@@ -40,7 +40,6 @@ from bodyformer.model.bodyformer import BodyFormer, Frames
 from bodyformer.model.variety import DEFAULT_VARIETY
 
 
-
 # -- masks -----------------------------------------------------------------------------------
 
 def band_mask(q_idx: torch.Tensor, k_idx: torch.Tensor, past: int | None, future: int | None,

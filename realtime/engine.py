@@ -314,7 +314,7 @@ class Engine:
             return
         t0 = time.monotonic()
         said = False
-        while not self.asr.ready and not self._stop_requested.is_set():
+        while not self._stop_requested.is_set():
             self._take_words()                         # "ready", or the child's error as a UserError
             if self.asr.ready:
                 break
@@ -326,7 +326,7 @@ class Engine:
                 print_err(f"waiting for the speech recogniser ({self.opts.asr}) to load ...")
                 said = True
             time.sleep(0.05)
-        if said:
+        if said and self.asr.ready:
             print_err(f"speech recogniser ready after {time.monotonic() - t0:.1f} s")
 
     def _run(self) -> dict:

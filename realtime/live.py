@@ -108,7 +108,8 @@ def options_from_args(args) -> LiveOptions:
         delay_ms=args.delay_ms, fps=args.fps, vmc=None if args.no_vmc else args.vmc,
         vmc_bundle=not args.vmc_no_bundle, ws=ws, allow_origin=args.allow_origin,
         token=access_token(ws, args.token), reconnect=args.reconnect,
-        record=args.record, log=args.log, seed=args.seed, variety=args.variety, threads=args.threads, duration_s=args.duration_s,
+        record=args.record, log=args.log, seed=args.seed, variety=args.variety, threads=args.threads,
+        duration_s=args.duration_s,
         quiet=args.quiet, motion_stats=args.stats)
 
 
