@@ -28,7 +28,6 @@ import numpy as np
 from bodyformer.model.errors import UserError
 
 
-
 @dataclass
 class ProcessAsrStats:
     processed_s: float = 0.0
@@ -51,6 +50,20 @@ class ProcessWord:
         return (self.emitted_ns - self.end_ns) / 1e6
 
 
+def _no_named_semaphores_for_progress_bars() -> None:
+    """tqdm (which faster-whisper uses) makes a multiprocessing lock, a named semaphore, at its first
+    bar. This process may end by os._exit or be killed by the parent at the end of a run: the
+    semaphore is then never unlinked, and the resource tracker warns of a "leaked semaphore" after
+    the run's summary. This process starts no processes, so a thread lock is all tqdm needs."""
+    import threading
+
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return
+    tqdm.set_lock(threading.RLock())
+
+
 def _child(name, vosk_model, whisper_model, pca_state, inbox, outbox, max_backlog_s):
     import logging
     import os
@@ -59,6 +72,7 @@ def _child(name, vosk_model, whisper_model, pca_state, inbox, outbox, max_backlo
     import torch
 
     torch.set_num_threads(1)
+    _no_named_semaphores_for_progress_bars()
     from bodyformer.realtime.asr import AsrWorker, make_backend
 
     try:
@@ -99,9 +113,15 @@ def _child(name, vosk_model, whisper_model, pca_state, inbox, outbox, max_backlo
     if worker.stuck:
         # the recogniser thread is still inside Whisper (a slow CPU): a normal exit would run the
         # native library's destructors under it and abort with "terminate called without an
-        # active exception" on the user's terminal; leave at once, once what was said is sent
+        # active exception" on the user's terminal; leave at once, once what was said is sent.
+        # multiprocessing's own exit finalizers still run first: they unlink the semaphores this
+        # process made (tqdm's lock, for one), which os._exit would leave for the resource tracker
+        # to warn about ("leaked semaphore objects") after the run's summary
+        from multiprocessing import util as mp_util
+
         outbox.close()
         outbox.join_thread()
+        mp_util._run_finalizers(0)
         os._exit(0)
 
 

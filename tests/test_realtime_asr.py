@@ -232,3 +232,44 @@ def test_worker_survives_a_failing_backend_logs_once_and_retries(caplog):
     # chunk 0 failed, 1-5 skipped, 6 failed after the reset, 7-11 skipped, 12-29 recognised
     assert be.fed == [i * 20_000_000 for i in range(12, 30)]
     assert len(events) == 18
+
+
+KILLED_CHILD_SCRIPT = '''
+import multiprocessing as mp
+import sys
+
+
+def child(fix, ready):
+    if fix:
+        from bodyformer.realtime.asr_process import _no_named_semaphores_for_progress_bars
+        _no_named_semaphores_for_progress_bars()
+    from tqdm import tqdm
+    tqdm(total=1, disable=True)          # what faster-whisper does while it transcribes
+    ready.set()
+    import time
+    time.sleep(60)
+
+
+if __name__ == "__main__":
+    ctx = mp.get_context("spawn")
+    ready = ctx.Event()
+    p = ctx.Process(target=child, args=(sys.argv[1] == "fix", ready))
+    p.start()
+    assert ready.wait(60)
+    p.kill()                             # as ProcessAsr.stop does to a child that will not end
+    p.join()
+'''
+
+
+@pytest.mark.parametrize("fix", ["fix", "no-fix"])
+def test_a_killed_recogniser_process_leaves_no_semaphore_to_warn_about(tmp_path, fix):
+    """The recogniser's process may be killed at the end of a run; a named semaphore it made (tqdm's
+    lock) would make the resource tracker print a 'leaked semaphore' warning after the summary."""
+    import sys
+
+    script = tmp_path / "killed_child.py"
+    script.write_text(KILLED_CHILD_SCRIPT)
+    r = subprocess.run([sys.executable, str(script), fix], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    leaked = "leaked semaphore" in r.stderr
+    assert leaked == (fix == "no-fix"), r.stderr
