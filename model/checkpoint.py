@@ -141,10 +141,17 @@ def read_checkpoint_dict(path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise UserError(f"checkpoint {path} does not exist; pass --checkpoint with a trained model file.")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != b"PK\x03\x04":  # torch.save writes a zip archive
+        raise UserError(f"{path} is not a BodyFormer checkpoint (not a PyTorch file); pass --checkpoint "
+                        f"with a model file written by `bodyformer train`.")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # corrupt zip, truncated file, pickle with code: all refused
-        reason = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
+        # torch's first sentence says what failed; the rest is advice about torch.load itself
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        reason = first_line.split(". ")[0].rstrip(".")[:120]
         raise UserError(f"{path} is not a readable BodyFormer checkpoint (corrupt, truncated or "
                         f"not weights-only: {reason}).") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:

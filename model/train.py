@@ -752,6 +752,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.batch_size < 1 or args.seq_frames < 2:
         raise UserError("--batch-size must be >= 1 and --seq-frames >= 2.")
+    if args.steps is not None and args.steps < 1:
+        raise UserError(f"--steps must be at least 1 (steps per stage), got {args.steps}.")
+    if args.epochs is not None and not args.epochs > 0:
+        raise UserError(f"--epochs must be more than 0, got {args.epochs:g}.")
+    if args.lr is not None and not args.lr > 0:
+        raise UserError(f"--lr must be more than 0, got {args.lr:g}.")
     if not 0.0 <= float(getattr(args, "audio_dropout", 0.0)) <= 1.0:
         raise UserError("--audio-dropout is a share of the crops: give a value from 0 to 1.")
     if not 0.0 <= float(getattr(args, "word_dropout", 0.0)) <= 1.0:

@@ -215,13 +215,19 @@ class Engine:
         from bodyformer.realtime.playout import PlayoutScheduler
 
         opts = self.opts
-        torch.set_num_threads(max(1, int(opts.threads)))
         if opts.asr == "auto":
             opts.asr = default_asr()
         if opts.lookahead_ms % 50:
             raise UserError("--lookahead-ms must be a multiple of 50 (one 20 fps frame)")
         if opts.fps not in (20, 30, 60):
             raise UserError("--fps must be 20, 30 or 60")
+        if opts.delay_ms < 0:
+            raise UserError(f"--delay-ms must be 0 or more (the wait from capture to send), got {opts.delay_ms}")
+        if opts.duration_s is not None and opts.duration_s <= 0:
+            raise UserError(f"--duration-s must be a positive number of seconds, got {opts.duration_s:g}")
+        if opts.threads < 1:
+            raise UserError(f"--threads must be at least 1, got {opts.threads}")
+        torch.set_num_threads(opts.threads)
         check_variety(opts.variety)
         self.ckpt = load_model(opts.checkpoint)
         self.outputs = PoseOutputs(self.ckpt)
@@ -262,7 +268,7 @@ class Engine:
         if opts.ws:
             from bodyformer.realtime.outputs.ws import WsServer, make_hello_message
             from bodyformer.realtime.outputs.vmc import parse_host_port
-            host, port = parse_host_port(opts.ws, 8765)
+            host, port = parse_host_port(opts.ws, 8765, "--ws")
             hello = make_hello_message(self.outputs.hello_joints(), fps=20, config={
                 "lookahead_ms": opts.lookahead_ms, "delay_ms": opts.delay_ms,
                 "checkpoint": str(self.ckpt.path), "vmc_fps": opts.fps})

@@ -82,7 +82,7 @@ def ws_address(args) -> str | None:
     if not args.host:
         return args.ws
     from bodyformer.realtime.outputs.vmc import parse_host_port
-    _, port = parse_host_port(args.ws, 8765)
+    _, port = parse_host_port(args.ws, 8765, "--ws")
     host = f"[{args.host}]" if ":" in args.host else args.host
     return f"{host}:{port}"
 
@@ -96,7 +96,7 @@ def access_token(ws: str | None, token: str | None) -> str | None:
     if ws is None:
         return None
     from bodyformer.realtime.outputs.vmc import parse_host_port
-    host, _ = parse_host_port(ws, 8765)
+    host, _ = parse_host_port(ws, 8765, "--ws")
     return None if is_loopback(host) else secrets.token_urlsafe(18)
 
 

@@ -226,3 +226,6 @@ def test_bad_mocap_folders_are_user_errors(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["corpus", "build", "--mocap", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
     assert "no .bvh files" in capsys.readouterr().err
+    assert main(["corpus", "build", "--mocap", str(tmp_path / "empty"), "--out", str(tmp_path / "o"),
+                 "--hours", "-1"]) == 2
+    assert "--hours must be more than 0" in capsys.readouterr().err

@@ -125,6 +125,8 @@ def test_live_realtime_streams_websocket_and_vmc(tiny_dataset, tiny_checkpoint, 
     (["--input", "missing.wav"], "missing.wav"),
     (["--lookahead-ms", "75"], "lookahead"),
     (["--variety", "5"], "--variety"),
+    (["--delay-ms", "-5"], "--delay-ms"),
+    (["--duration-s", "0"], "--duration-s"),
 ])
 def test_live_bad_setups_end_in_one_sentence(tiny_checkpoint, tiny_dataset, tmp_path, extra, needle):
     args = ["live", "--input", tiny_dataset / "wav" / "clip00.wav", "--checkpoint", tiny_checkpoint,

@@ -64,13 +64,14 @@ def test_missing_corrupt_and_truncated_files(tmp_path):
         load_checkpoint(tmp_path / "nope.pt")
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint at all" * 10)
-    with pytest.raises(UserError, match="not a readable"):
+    with pytest.raises(UserError, match=r"not a BodyFormer checkpoint \(not a PyTorch file\)"):
         load_checkpoint(junk)
     path, _ = saved(tmp_path)
     data = path.read_bytes()
     cut = tmp_path / "cut.pt"
     cut.write_bytes(data[: len(data) // 2])
-    with pytest.raises(UserError):
+    with pytest.raises(UserError, match=r"not a readable BodyFormer checkpoint \(corrupt, truncated or not "
+                                        r"weights-only: [^.]*\)\.$"):
         load_checkpoint(cut)
     flipped = bytearray(data)
     mid = len(flipped) // 2

@@ -117,6 +117,10 @@ def test_bad_caches_are_user_errors(tmp_path):
     for flag in ("magnitude_weight", "envelope_weight", "kl_scale"):
         with pytest.raises(UserError, match="must be >= 0"):
             train_mod.run(make_args(tmp_path / "c", tmp_path / "run", steps=1, **{flag: -1.0}))
+    for flags, match in (({"steps": 0}, "--steps"), ({"epochs": 0.0}, "--epochs"),
+                         ({"steps": 1, "lr": -1e-4}, "--lr")):
+        with pytest.raises(UserError, match=match):
+            train_mod.run(make_args(tmp_path / "c", tmp_path / "run", **flags))
     (tmp_path / "c" / "meta.json").write_text("{broken")
     with pytest.raises(UserError, match="cannot read"):
         TrainingData.load(tmp_path / "c")

@@ -133,5 +133,7 @@ def test_bad_bones_and_addresses():
     assert parse_host_port("127.0.0.1:9000") == ("127.0.0.1", 9000)
     assert parse_host_port("[::1]:9000") == ("::1", 9000)
     assert parse_host_port("myhost") == ("myhost", 39539)
-    with pytest.raises(UserError):
+    with pytest.raises(UserError, match=r"^--vmc 'host:port'"):
         parse_host_port("host:port")
+    with pytest.raises(UserError, match=r"^--ws '127.0.0.1:abc'.*127.0.0.1:8765"):
+        parse_host_port("127.0.0.1:abc", 8765, "--ws")

@@ -377,6 +377,8 @@ def run(args: argparse.Namespace) -> int:
     lo_s, hi_s = sorted(args.clip_seconds)
     if lo_s < 4:
         raise UserError("--clip-seconds: clips must be at least 4 s long.")
+    if args.clips is None and not args.hours > 0:
+        raise UserError(f"--hours must be more than 0, got {args.hours:g}.")
     extra_hours = float(getattr(args, "extra_train_hours", 0.0) or 0.0)
     if extra_hours < 0:
         raise UserError("--extra-train-hours must be 0 or more.")

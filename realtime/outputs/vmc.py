@@ -159,18 +159,19 @@ def pack_datagrams(messages: Sequence[bytes], bundle: bool = True,
     return out
 
 
-def parse_host_port(text: str, default_port: int = DEFAULT_VMC_PORT) -> tuple[str, int]:
-    """'HOST:PORT', 'HOST', '[v6addr]:PORT' or ':PORT' -> (host, port); UserError if malformed."""
+def parse_host_port(text: str, default_port: int = DEFAULT_VMC_PORT, flag: str = "--vmc") -> tuple[str, int]:
+    """'HOST:PORT', 'HOST', '[v6addr]:PORT' or ':PORT' -> (host, port); UserError if malformed,
+    naming ``flag`` (the option the text came from) and an example with ``default_port``."""
     text = text.strip()
     host, port = text, str(default_port)
     if text.startswith("["):
         end = text.find("]")
         if end < 0:
-            raise UserError(f"--vmc {text!r}: unclosed '[' in the address; write [ADDR]:PORT.")
+            raise UserError(f"{flag} {text!r}: unclosed '[' in the address; write [ADDR]:PORT.")
         host, rest = text[1:end], text[end + 1:]
         if rest:
             if not rest.startswith(":"):
-                raise UserError(f"--vmc {text!r}: expected ':PORT' after ']'.")
+                raise UserError(f"{flag} {text!r}: expected ':PORT' after ']'.")
             port = rest[1:]
     elif text.count(":") == 1:
         host, port = text.split(":")
@@ -178,9 +179,9 @@ def parse_host_port(text: str, default_port: int = DEFAULT_VMC_PORT) -> tuple[st
     try:
         port_n = int(port)
     except ValueError:
-        raise UserError(f"--vmc {text!r}: the port must be a number, e.g. 127.0.0.1:39539.") from None
+        raise UserError(f"{flag} {text!r}: the port must be a number, e.g. 127.0.0.1:{default_port}.") from None
     if not 0 < port_n < 65536:
-        raise UserError(f"--vmc {text!r}: the port must be between 1 and 65535.")
+        raise UserError(f"{flag} {text!r}: the port must be between 1 and 65535.")
     return host, port_n
 
 
