@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 KERNEL = 3
+NONE_LOGIT_GAP = 1e4        # `delay_logits`' fill: "no lexicon word" this many logits above every class
 DILATIONS = (1, 2, 4, 8, 1, 2)
 HIDDEN = 96
 RECEPTIVE_FIELD = 1 + (KERNEL - 1) * sum(DILATIONS)     # 37 frames, 1.85 s
@@ -76,3 +77,20 @@ class KeywordSpotter(nn.Module):
             after.append(h[..., h.shape[-1] - block.pad:])
             h = block(h)
         return self.out(h).transpose(1, 2), after
+
+
+def delay_logits(logits, lags):
+    """Each sequence's spotter output heard later, as the decoder meets it live (`train --spotter-lag`).
+
+    logits (B, T, 1 + K), lags (B,) whole frames >= 0 -> (B, T, 1 + K) where sequence b's frame t holds
+    its frame t - lags[b], and its first lags[b] frames say "no lexicon word" (class 0, by
+    NONE_LOGIT_GAP). Why: on its training clips the spotter names a word's class at its onset 65 % of
+    the time and 0.1 s later 92 %; on unseen voices and sentences 35 % and 53 % (docs/RESULTS.md),
+    so a decoder trained on the former meets a later, weaker signal live than any it learned from.
+    """
+    B, T, C = logits.shape
+    t = torch.arange(T, device=logits.device)[None, :] - lags.to(logits.device)[:, None]     # (B, T)
+    shifted = torch.gather(logits, 1, t.clamp_min(0)[..., None].expand(B, T, C))
+    none = torch.full_like(logits, -NONE_LOGIT_GAP)
+    none[..., 0] = 0.0
+    return torch.where((t >= 0)[..., None], shifted, none)

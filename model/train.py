@@ -93,6 +93,7 @@ KEYWORD_PIECE_LEAD = 4
 KEYWORD_DATA_SHARE = 0.5
 FAR_VIEW_FROM = 10   # batches drawn with a lookahead above this read the cache's far word view (lookahead 20)
 WEIGHT_DECAY = 1e-2
+MAX_SPOTTER_LAG = 20  # train --spotter-lag: at most 1 s
 BETAS = (0.9, 0.999)
 
 
@@ -469,10 +470,12 @@ def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, a
 def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
                       weight_envelope: float = 0.0, joint_dim_weights=None, weight_lexicon: float = 0.0,
                       weight_keyword: float = 0.0, keyword_splice: float = 0.0,
-                      weight_exemplar: float = 0.0, exemplar_bank=None, audio_dropout: float = 0.0):
+                      weight_exemplar: float = 0.0, exemplar_bank=None, audio_dropout: float = 0.0,
+                      spotter_lag: int = 0):
     import torch
     from bodyformer.model import exemplars, losses
     from bodyformer.model.bodyformer import Frames
+    from bodyformer.model.keyword_spotter import delay_logits
     from bodyformer.model.streaming import sequence_masks
 
     class StepModule(torch.nn.Module):
@@ -516,14 +519,19 @@ def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
             speech = losses.spec_augment(speech_in, gen, mel_dim=cfg.mel_dim)
             prev, _ = losses.frame_dropout(batch["prev_pose"], gen,
                                            p_drop if cfg.feed_previous_pose else 1.0)
-            heard, spotted = speech, None
+            heard, spotted, spotter_logits = speech, None, None
+            if (audio_dropout or spotter_lag) and m.keyword_spotter is not None:
+                spotted = spotter_logits = m.spot_keywords(speech)
             if audio_dropout and m.keyword_spotter is not None:
                 # a share of the crops without their sound for the encoder (the spotter still hears it), so
                 # the decoder has to make the gesture from what the spotter names
-                spotted = m.spot_keywords(speech)
                 mute = torch.rand(B, generator=gen).to(dev) < audio_dropout
                 heard = speech.clone()
                 heard[..., : cfg.mel_dim] = torch.where(mute[:, None, None], 0.0, speech[..., : cfg.mel_dim])
+            if spotter_lag and m.keyword_spotter is not None:
+                # the encoder hears the spotter 0..spotter_lag frames late, as on voices it never heard;
+                # the spotter's own loss below still reads its output in time
+                spotted = delay_logits(spotter_logits, torch.randint(0, spotter_lag + 1, (B,), generator=gen))
             out = m(heard, frames, prev, enc_mask, dec_mask, cross_mask,
                     target_pose=batch["pose"], is_start=batch["is_start"], valid=valid, keyword_logits=spotted)
             frame_w = valid.float() * (1.0 + weight_lexicon * batch["lexicon"]) if weight_lexicon else valid
@@ -535,7 +543,7 @@ def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
             loss = losses.total_loss(lg, lm, kl, kl_w, weight_magnitude, le, weight_envelope)
             parts = {"lg": lg.detach(), "lm": lm.detach(), "kl": kl.detach(), "le": le.detach()}
             if weight_keyword:
-                logits = out["keyword_logits"]
+                logits = out["keyword_logits"] if spotter_logits is None else spotter_logits
                 lk = losses.keyword_loss(logits, batch["keyword"], valid)
                 if keyword_splice > 0:          # the spliced sequences: words out of their sentences
                     spliced = losses.spec_augment(batch["splice_speech"], gen, mel_dim=cfg.mel_dim)
@@ -671,6 +679,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with a keyword spotter: share of the cross-modal crops whose audio the encoder does not "
                              "get (the spotter still hears it), so the decoder learns to make a word's gesture from "
                              "the class the spotter names and not from having heard the training clip; default 0")
+    parser.add_argument("--spotter-lag", type=int, default=0, metavar="N",
+                        help="with a keyword spotter: the encoder hears the spotter's output 0 to N frames late "
+                             "(one lag per crop; the spotter's own loss reads it in time), as live on voices and "
+                             "sentences it never heard, where it names a word's class later and less surely "
+                             "than on its training clips; default 0")
     parser.add_argument("--exemplar-weight", type=float, default=0.0, metavar="W",
                         help="cross-modal stage: add W x a soft nearest-neighbour classification of the motion "
                              "around each lexicon word's onset against the training split's real gestures "
@@ -768,6 +781,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--keyword-splice trains the keyword spotter: give --keyword-weight too.")
     if float(getattr(args, "audio_dropout", 0.0)) > 0 and not float(getattr(args, "keyword_weight", 0.0)) > 0:
         raise UserError("--audio-dropout leaves the decoder the keyword spotter's output: give --keyword-weight too.")
+    if not 0 <= int(getattr(args, "spotter_lag", 0)) <= MAX_SPOTTER_LAG:
+        raise UserError(f"--spotter-lag is a number of 20 fps frames: give 0 to {MAX_SPOTTER_LAG}.")
+    if int(getattr(args, "spotter_lag", 0)) > 0 and not float(getattr(args, "keyword_weight", 0.0)) > 0:
+        raise UserError("--spotter-lag delays the keyword spotter's output: give --keyword-weight too.")
     if getattr(args, "keyword_data", None) and not float(getattr(args, "keyword_splice", 0.0)) > 0:
         raise UserError("--keyword-data gives pieces to --keyword-splice: give --keyword-splice too.")
     if getattr(args, "keyword_reset", False) and not float(getattr(args, "keyword_weight", 0.0)) > 0:
@@ -910,6 +927,7 @@ def _trained_info(args, progress, device, seconds, speech_view: str = "live") ->
             "exemplar_weight": float(getattr(args, "exemplar_weight", 0.0)),
             "word_dropout": float(getattr(args, "word_dropout", 0.0)),
             "audio_dropout": float(getattr(args, "audio_dropout", 0.0)),
+            "spotter_lag": int(getattr(args, "spotter_lag", 0)),
             "keyword_splice": float(getattr(args, "keyword_splice", 0.0)),
             "keyword_reset": bool(getattr(args, "keyword_reset", False)),
             "keyword_data": getattr(args, "keyword_data", None),
@@ -980,7 +998,8 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
                                     float(getattr(args, "keyword_weight", 0.0)) if stage == "crossmodal" else 0.0,
                                     float(getattr(args, "keyword_splice", 0.0)) if stage == "crossmodal" else 0.0,
                                     weight_exemplar, bank,
-                                    float(getattr(args, "audio_dropout", 0.0)) if stage == "crossmodal" else 0.0)
+                                    float(getattr(args, "audio_dropout", 0.0)) if stage == "crossmodal" else 0.0,
+                                    int(getattr(args, "spotter_lag", 0)) if stage == "crossmodal" else 0)
     step_module.to(device)
     runner = step_module
     if dist_info.world > 1:

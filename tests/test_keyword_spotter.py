@@ -60,3 +60,14 @@ def test_a_stream_of_steps_equals_the_whole_sequence_pass():
     assert t == 70
     assert (torch.cat(parts, 1) - whole).abs().max().item() < 1e-5
     assert [s.shape[-1] for s in state] == [2 * d for d in (1, 2, 4, 8, 1, 2)]
+
+
+def test_delayed_logits_are_the_same_frames_later_after_no_lexicon_word():
+    from bodyformer.model.keyword_spotter import delay_logits
+
+    logits = torch.randn(3, 10, 4)
+    late = delay_logits(logits, torch.tensor([0, 3, 12]))
+    assert torch.equal(late[0], logits[0])
+    assert torch.equal(late[1, 3:], logits[1, :7])
+    probs = torch.softmax(late, dim=-1)
+    assert torch.allclose(probs[1, :3, 0], torch.ones(3)) and torch.allclose(probs[2, :, 0], torch.ones(10))

@@ -570,10 +570,9 @@ def test_exemplar_weight_adds_the_gesture_exemplar_loss_and_it_falls(tiny_config
                                 batch_size=4, seq_frames=32, device="cpu", exemplar_weight=1.0))
 
 
-def test_audio_dropout_hides_the_sound_from_the_encoder_but_not_from_the_spotter(tiny_config, tmp_path):
-    """--audio-dropout 1: the encoder's speech projection gets no gradient through its mel inputs (they
-    are the training mean, zero), the spotter still learns from the mel; without a spotter it is an error."""
-    from bodyformer.model.bodyformer import BodyFormer
+def _keyword_data_batch_and_config():
+    """Two synthetic clips labelled with one keyword class where a mel band is loud, a batch of four of
+    their crops, and a tiny config with a keyword spotter."""
     from bodyformer.model.config import ModelConfig
 
     data = synthetic_data(n_clips=2)
@@ -584,7 +583,16 @@ def test_audio_dropout_hides_the_sound_from_the_encoder_but_not_from_the_spotter
     crops = train_mod._crop_dataset(data, data.clips, 32, seed=0)
     batch = {k: torch.as_tensor(np.stack([crops[i][k] for i in range(4)])) for k in crops[0]}
     torch.manual_seed(0)
-    cfg = ModelConfig(**TINY, pose_dim=POSE_DIM, speech_dim=59, n_keyword_classes=1, feed_previous_pose=False)
+    return data, batch, ModelConfig(**TINY, pose_dim=POSE_DIM, speech_dim=59, n_keyword_classes=1,
+                                    feed_previous_pose=False)
+
+
+def test_audio_dropout_hides_the_sound_from_the_encoder_but_not_from_the_spotter(tiny_config, tmp_path):
+    """--audio-dropout 1: the encoder's speech projection gets no gradient through its mel inputs (they
+    are the training mean, zero), the spotter still learns from the mel; without a spotter it is an error."""
+    from bodyformer.model.bodyformer import BodyFormer
+
+    data, batch, cfg = _keyword_data_batch_and_config()
     grads = {}
     for p in (0.0, 1.0):
         model = BodyFormer(cfg)
@@ -601,3 +609,28 @@ def test_audio_dropout_hides_the_sound_from_the_encoder_but_not_from_the_spotter
     with pytest.raises(UserError, match="keyword-weight"):
         train_mod.run(make_args(cache, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
                                 batch_size=4, seq_frames=32, device="cpu", audio_dropout=0.5))
+
+
+def test_spotter_lag_delays_what_the_encoder_hears_and_not_what_the_spotter_learns(tiny_config, tmp_path):
+    """--spotter-lag N: the encoder gets the spotter's output late (so the motion changes), the spotter's
+    own loss is the same as without the lag; without a spotter, or beyond the bound, a one-line error."""
+    from bodyformer.model.bodyformer import BodyFormer
+
+    data, batch, cfg = _keyword_data_batch_and_config()
+    model = BodyFormer(cfg).eval()
+    torch.nn.init.normal_(model.keyword_in.weight, std=0.5)          # the spotter's way in is open
+    parts = {}
+    for lag in (0, 6):
+        step = train_mod._make_step_module(model, weight_keyword=1.0, spotter_lag=lag)
+        with torch.no_grad():
+            parts[lag] = step(batch, "crossmodal", 1, torch.zeros(4, dtype=torch.long),
+                              torch.Generator().manual_seed(0), 1.0, 1.0)
+    assert torch.allclose(parts[0]["lk"], parts[6]["lk"])             # the spotter learns in time
+    assert not torch.allclose(parts[0]["lg"], parts[6]["lg"])         # the decoder met it late
+    cache = tmp_path / "cache"
+    data.save(cache)
+    for bad, match in (({"spotter_lag": 2}, "keyword-weight"),
+                       ({"spotter_lag": train_mod.MAX_SPOTTER_LAG + 1, "keyword_weight": 1.0}, "0 to")):
+        with pytest.raises(UserError, match=match):
+            train_mod.run(make_args(cache, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
+                                    batch_size=4, seq_frames=32, device="cpu", **bad))
