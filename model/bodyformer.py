@@ -283,6 +283,16 @@ class BodyFormer(nn.Module):
         origin = frames.t[:, :1] if self.training else None
         return norm(h) + self.gpe(frames.t, origin=origin)
 
+    def set_dropout(self, p: float) -> None:
+        """Every dropout of the network (its layers' and its attention's) to p, and cfg.dropout with
+        them (`train --dropout`: a fine-tune with another rate than its checkpoint's)."""
+        for module in self.modules():
+            if isinstance(module, nn.Dropout):
+                module.p = p
+            elif isinstance(module, Attention):
+                module.dropout = p
+        self.cfg = self.cfg.replace(dropout=p)
+
     def add_keyword_spotter(self, n_classes: int) -> None:
         """Give this network a keyword spotter for n_classes lexicon classes (fresh weights; the way in
         starts at zero, so the network computes what it did before until training moves it)."""

@@ -679,6 +679,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with a keyword spotter: share of the cross-modal crops whose audio the encoder does not "
                              "get (the spotter still hears it), so the decoder learns to make a word's gesture from "
                              "the class the spotter names and not from having heard the training clip; default 0")
+    parser.add_argument("--dropout", type=float, default=None, metavar="P",
+                        help="the network's dropout rate in every layer (default: the config's, 0.1 in live and "
+                             "paper; with --init it replaces the checkpoint's), against a decoder that learns its "
+                             "training clips")
     parser.add_argument("--spotter-lag", type=int, default=0, metavar="N",
                         help="with a keyword spotter: the encoder hears the spotter's output 0 to N frames late "
                              "(one lag per crop; the spotter's own loss reads it in time), as live on voices and "
@@ -769,6 +773,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--steps must be at least 1 (steps per stage), got {args.steps}.")
     if args.epochs is not None and not args.epochs > 0:
         raise UserError(f"--epochs must be more than 0, got {args.epochs:g}.")
+    if getattr(args, "dropout", None) is not None and not 0.0 <= args.dropout < 1.0:
+        raise UserError(f"--dropout is a rate: give a value from 0 up to (not including) 1, got {args.dropout:g}.")
     if args.lr is not None and not args.lr > 0:
         raise UserError(f"--lr must be more than 0, got {args.lr:g}.")
     if not 0.0 <= float(getattr(args, "audio_dropout", 0.0)) <= 1.0:
@@ -830,6 +836,9 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "init", None) and not resume:
         cfg = _fine_tune_config(args, cfg)
         model.cfg = cfg
+    if getattr(args, "dropout", None) is not None and not resume and cfg.dropout != args.dropout:
+        model.set_dropout(float(args.dropout))          # the network's dropout rate, in every layer
+        cfg = model.cfg
     if float(getattr(args, "keyword_weight", 0.0)) > 0:
         cfg = _with_keyword_spotter(model, cfg, data, args.data, args.seed,
                                     fresh=bool(getattr(args, "keyword_reset", False)) and not resume)
@@ -928,6 +937,7 @@ def _trained_info(args, progress, device, seconds, speech_view: str = "live") ->
             "word_dropout": float(getattr(args, "word_dropout", 0.0)),
             "audio_dropout": float(getattr(args, "audio_dropout", 0.0)),
             "spotter_lag": int(getattr(args, "spotter_lag", 0)),
+            "dropout": getattr(args, "dropout", None),
             "keyword_splice": float(getattr(args, "keyword_splice", 0.0)),
             "keyword_reset": bool(getattr(args, "keyword_reset", False)),
             "keyword_data": getattr(args, "keyword_data", None),

@@ -634,3 +634,25 @@ def test_spotter_lag_delays_what_the_encoder_hears_and_not_what_the_spotter_lear
         with pytest.raises(UserError, match=match):
             train_mod.run(make_args(cache, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
                                     batch_size=4, seq_frames=32, device="cpu", **bad))
+
+
+def test_dropout_of_a_fine_tune_reaches_every_layer_and_the_saved_config(cache, tiny_config, tmp_path):
+    """--dropout P with --init: every dropout layer and attention of the tuned network drops at P, the
+    checkpoint records it (so a resume keeps it), and a rate outside [0, 1) is a one-line error."""
+    from bodyformer.model.bodyformer import Attention
+    from bodyformer.model.checkpoint import load_checkpoint
+
+    base = tmp_path / "base"
+    assert train_mod.run(make_args(cache, base, config=tiny_config, stage="crossmodal", steps=2,
+                                   batch_size=4, seq_frames=32, device="cpu")) == 0
+    ft = tmp_path / "ft"
+    assert train_mod.run(make_args(cache, ft, config=tiny_config, stage="crossmodal", steps=2, batch_size=4,
+                                   seq_frames=32, device="cpu", init=str(base / "model.pt"), dropout=0.35)) == 0
+    before, tuned = load_checkpoint(base / "model.pt"), load_checkpoint(ft / "model.pt")
+    assert before.config.dropout != 0.35 and tuned.config.dropout == 0.35
+    rates = [m.p for m in tuned.model.modules() if isinstance(m, torch.nn.Dropout)]
+    rates += [m.dropout for m in tuned.model.modules() if isinstance(m, Attention)]
+    assert len(rates) > 10 and set(rates) == {0.35}
+    with pytest.raises(UserError, match="--dropout"):
+        train_mod.run(make_args(cache, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
+                                batch_size=4, seq_frames=32, device="cpu", dropout=1.0))
