@@ -32,7 +32,7 @@ def frechet_distance(feat_a: np.ndarray, feat_b: np.ndarray) -> float:
     mu_a, mu_b = feat_a.mean(0), feat_b.mean(0)
     cov_a = np.cov(feat_a, rowvar=False)
     cov_b = np.cov(feat_b, rowvar=False)
-    covmean, _ = linalg.sqrtm(cov_a @ cov_b, disp=False)
+    covmean = linalg.sqrtm(cov_a @ cov_b)   # no `disp`: deprecated in SciPy 1.17, gone in 1.18
     if not np.isfinite(covmean).all():
         eps = np.eye(len(cov_a)) * 1e-6
         covmean = linalg.sqrtm((cov_a + eps) @ (cov_b + eps))
