@@ -113,15 +113,11 @@ def _child(name, vosk_model, whisper_model, pca_state, inbox, outbox, max_backlo
     if worker.stuck:
         # the recogniser thread is still inside Whisper (a slow CPU): a normal exit would run the
         # native library's destructors under it and abort with "terminate called without an
-        # active exception" on the user's terminal; leave at once, once what was said is sent.
-        # multiprocessing's own exit finalizers still run first: they unlink the semaphores this
-        # process made (tqdm's lock, for one), which os._exit would leave for the resource tracker
-        # to warn about ("leaked semaphore objects") after the run's summary
-        from multiprocessing import util as mp_util
-
+        # active exception" on the user's terminal; leave at once, once what was said is sent
+        # (this process made no named semaphore that would outlive it: see
+        # _no_named_semaphores_for_progress_bars)
         outbox.close()
         outbox.join_thread()
-        mp_util._run_finalizers(0)
         os._exit(0)
 
 
