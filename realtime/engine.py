@@ -266,9 +266,8 @@ class Engine:
             self.vmc = VmcSender(host, port, self.outputs.bones, self.outputs.rest_offsets_m,
                                  bundle=opts.vmc_bundle)
         if opts.ws:
-            from bodyformer.realtime.outputs.ws import WsServer, make_hello_message
-            from bodyformer.realtime.outputs.vmc import parse_host_port
-            host, port = parse_host_port(opts.ws, 8765, "--ws")
+            from bodyformer.realtime.outputs.ws import WsServer, make_hello_message, parse_ws_address
+            host, port = parse_ws_address(opts.ws)
             hello = make_hello_message(self.outputs.hello_joints(), fps=20, config={
                 "lookahead_ms": opts.lookahead_ms, "delay_ms": opts.delay_ms,
                 "checkpoint": str(self.ckpt.path), "vmc_fps": opts.fps})

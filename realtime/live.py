@@ -81,8 +81,8 @@ def ws_address(args) -> str | None:
         return None
     if not args.host:
         return args.ws
-    from bodyformer.realtime.outputs.vmc import parse_host_port
-    _, port = parse_host_port(args.ws, 8765, "--ws")
+    from bodyformer.realtime.outputs.ws import parse_ws_address
+    _, port = parse_ws_address(args.ws)
     host = f"[{args.host}]" if ":" in args.host else args.host
     return f"{host}:{port}"
 
@@ -95,8 +95,8 @@ def access_token(ws: str | None, token: str | None) -> str | None:
         return token.strip()
     if ws is None:
         return None
-    from bodyformer.realtime.outputs.vmc import parse_host_port
-    host, _ = parse_host_port(ws, 8765, "--ws")
+    from bodyformer.realtime.outputs.ws import parse_ws_address
+    host, _ = parse_ws_address(ws)
     return None if is_loopback(host) else secrets.token_urlsafe(18)
 
 
