@@ -68,14 +68,6 @@ MAX_QUEUED_POSES = 8          # per client (0.4 s at 20 fps); past that the olde
 MAX_QUEUED_OTHER = 64         # hello, words, stats: per client
 EVICT_AFTER_S = 3.0           # a ping unanswered (or one send blocked) this long drops the client
 PING_INTERVAL_S = 1.0
-
-
-def parse_ws_address(text: str) -> tuple[str, int]:
-    """--ws 'HOST:PORT' (or 'HOST', '[v6addr]:PORT', ':PORT') -> (host, port), DEFAULT_PORT when none is
-    given; a UserError naming --ws when malformed (the one address parser: outputs.vmc.parse_host_port)."""
-    from bodyformer.realtime.outputs.vmc import parse_host_port
-
-    return parse_host_port(text, DEFAULT_PORT, "--ws")
 MAX_CLIENT_MESSAGE_BYTES = 4096
 MAX_CLIENT_MESSAGES_PER_S = 50
 SOCKET_SNDBUF_BYTES = 64 * 1024   # small kernel buffer, so backpressure shows within a few frames
@@ -124,6 +116,14 @@ def _num(value: float, digits: int = 6) -> float:
     if not math.isfinite(out):
         raise ValueError(f"non-finite number {value!r} in a message")
     return out
+
+
+def parse_ws_address(text: str) -> tuple[str, int]:
+    """--ws 'HOST:PORT' (or 'HOST', '[v6addr]:PORT', ':PORT') -> (host, port), DEFAULT_PORT when none is
+    given; a UserError naming --ws when malformed (the one address parser: outputs.vmc.parse_host_port)."""
+    from bodyformer.realtime.outputs.vmc import parse_host_port
+
+    return parse_host_port(text, DEFAULT_PORT, "--ws")
 
 
 def _quat(q: Sequence[float]) -> list[float]:
