@@ -57,6 +57,7 @@ from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
 from bodyformer.model.errors import UserError
+from bodyformer.realtime.outputs.vmc import parse_host_port
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
@@ -121,8 +122,6 @@ def _num(value: float, digits: int = 6) -> float:
 def parse_ws_address(text: str) -> tuple[str, int]:
     """--ws 'HOST:PORT' (or 'HOST', '[v6addr]:PORT', ':PORT') -> (host, port), DEFAULT_PORT when none is
     given; a UserError naming --ws when malformed (the one address parser: outputs.vmc.parse_host_port)."""
-    from bodyformer.realtime.outputs.vmc import parse_host_port
-
     return parse_host_port(text, DEFAULT_PORT, "--ws")
 
 
