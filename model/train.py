@@ -31,28 +31,8 @@ end), model.pt (the final checkpoint, no optimizer state). Running again with th
 from last.pt: each stage continues until it has done its target number of steps.
 Under torchrun (WORLD_SIZE > 1) it trains with DistributedDataParallel; only rank 0 writes.
 
-The training cache (written by `bodyformer prepare`; `TrainingData.save` writes this layout):
-
-    CACHE/meta.json
-      {"format": "bodyformer-cache", "version": 1, "fps": 20,
-       "speech_dim": 59, "mel_dim": 27, "pose_dim": 129,
-       "clips": [{"name": str, "frames": T, "split": "train"|"val"|"test",
-                  "has_speech": bool (default true), "has_pose": bool (default true)}, ...],
-       "skeleton": {...plain lists...}        optional, copied into the checkpoint}
-    CACHE/data.npz   (clip i of meta["clips"] has the keys clip{i}_*)
-      clip{i}_speech  (T, 59) float32  RAW speech features: 27 log-mel | 32 PCA word features
-      clip{i}_modes   (T,)    int      0 NS, 1 SS, 2 LS
-      clip{i}_tprime  (T,)    int      frames since the mode label began (capped at 200)
-      clip{i}_pose    (T, D)  float32  RAW pose vectors [root_xyz_m | 6D per joint]
-      pose_mean, pose_std      (D,)   float32  statistics of the training split
-      speech_mean, speech_std  (59,)  float32
-      pca_mean (N,), pca_components (32, N)  float32, optional (the word PCA, into the checkpoint)
-    A motion-only clip (has_speech false, e.g. mocap without audio) has no clip{i}_speech and
-    is used by pretrain-motion only; its modes default to NS and t' to min(frame, 200). A
-    speech-only clip (has_pose false) has no clip{i}_pose and serves pretrain-speech only.
-    Training uses the clips whose split is "train" (or that have no split).
-    The trainer normalises: (x - mean) / std, with speech std below 1e-6 replaced by 1 and pose std
-    floored at POSE_STD_FLOOR (the checkpoint stores the std actually used).
+The training cache it reads is model/data/cache.py's (`bodyformer prepare` writes it); the crops it
+draws from it, their augmentations and the spotter's spliced sequences are model/data/crops.py's.
 """
 from __future__ import annotations
 
@@ -62,407 +42,25 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from bodyformer.model.data.cache import TrainingData
+from bodyformer.model.data.crops import crop_dataset, keyword_data_sources
 from bodyformer.model.errors import UserError
 
 STAGES = ("pretrain-speech", "pretrain-motion", "crossmodal")
 STAGE_LR = {"pretrain-speech": 1e-4, "pretrain-motion": 1e-4, "crossmodal": 1e-5}
-CACHE_FORMAT, CACHE_VERSION = "bodyformer-cache", 1
-TPRIME_CAP = 200
-STD_FLOOR = 1e-6
-# Pose dimensions that (nearly) never move in the data (a held stance, a fixed root) get this std,
-# not 1: the model learns to output 0 there either way, and a std of 1 would turn its small output
-# noise into centimetres of jitter on the whole body.
-POSE_STD_FLOOR = 1e-3
 DROPOUT_START, DROPOUT_END = 1.0, 0.6
 # losses.WEIGHT_MAGNITUDE (lambda2 of eq. 10), named here too so that `--help` need not import torch
 PAPER_MAGNITUDE_WEIGHT = 0.3
 KEYWORD_LR_SCALE = 5.0  # the keyword spotter's learning rate over the run's (_param_groups)
-# --keyword-splice: a spotter sequence is cut from pieces of random training clips, each piece
-# KEYWORD_PIECE_FRAMES long (uniform, end exclusive) and starting 0 .. KEYWORD_PIECE_LEAD - 1 frames
-# before a word onset (the start of a lexicon word's label run, or of speech after silence)
-KEYWORD_PIECE_FRAMES = (10, 60)
-KEYWORD_PIECE_LEAD = 4
-# --keyword-data: the share of spliced pieces cut from the keyword corpus (`corpus keywords`), the rest
-# from the training clips (measured with a probe of the spotter alone: 0.5 named 85 % of the test
-# split's lexicon words from their first 8 frames, against 74 % without it; docs/RESULTS.md)
-KEYWORD_DATA_SHARE = 0.5
 FAR_VIEW_FROM = 10   # batches drawn with a lookahead above this read the cache's far word view (lookahead 20)
 WEIGHT_DECAY = 1e-2
 MAX_SPOTTER_LAG = 20  # train --spotter-lag: at most 1 s
 BETAS = (0.9, 0.999)
-
-
-# -- the data interface ----------------------------------------------------------------------
-
-@dataclass
-class TrainingData:
-    """Clips of raw arrays plus the cache's statistics (see the module docstring)."""
-    clips: list                         # dicts: name, speech, modes, tprime, pose, has_speech, has_pose
-    pose_mean: np.ndarray
-    pose_std: np.ndarray
-    speech_mean: np.ndarray
-    speech_std: np.ndarray
-    pca: dict | None = None             # {"mean", "components"}
-    skeleton: dict = field(default_factory=dict)
-    speech_view: str = "live"           # which word view `clips` hold ("live" or "offline")
-    keyword_classes: list = field(default_factory=list)   # the classes clip["keyword"] counts from 1
-
-    def __post_init__(self):
-        self.pose_std = np.maximum(np.asarray(self.pose_std, np.float32), POSE_STD_FLOOR).astype(np.float32)
-        self.speech_std = np.where(np.asarray(self.speech_std) > STD_FLOOR, self.speech_std, 1.0).astype(np.float32)
-        self.pose_mean = np.asarray(self.pose_mean, np.float32)
-        self.speech_mean = np.asarray(self.speech_mean, np.float32)
-
-    @property
-    def pose_dim(self) -> int:
-        return len(self.pose_mean)
-
-    @property
-    def speech_dim(self) -> int:
-        return len(self.speech_mean)
-
-    def stats(self) -> dict:
-        return {"pose_mean": self.pose_mean, "pose_std": self.pose_std,
-                "speech_mean": self.speech_mean, "speech_std": self.speech_std}
-
-    def select(self, need_speech: bool, need_pose: bool) -> list:
-        return [c for c in self.clips if (c["has_speech"] or not need_speech)
-                and (c["has_pose"] or not need_pose)]
-
-    @classmethod
-    def load(cls, cache_dir, splits=("train",), speech_view: str = "live") -> "TrainingData":
-        """speech_view "live" reads clip{i}_speech; "offline" reads clip{i}_speech_offline (every
-        word on its frames, the paper's whole-clip view) where the cache has it."""
-        cache_dir = Path(cache_dir)
-        meta_path, npz_path = cache_dir / "meta.json", cache_dir / "data.npz"
-        if not meta_path.is_file() or not npz_path.is_file():
-            raise UserError(f"{cache_dir} is not a training cache (needs meta.json and data.npz); "
-                            f"make one with `bodyformer prepare`.")
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise UserError(f"{meta_path}: cannot read the cache description ({exc}).") from None
-        if not isinstance(meta, dict) or meta.get("format") != CACHE_FORMAT:
-            raise UserError(f"{meta_path} is not a {CACHE_FORMAT} description.")
-        if meta.get("version") != CACHE_VERSION:
-            raise UserError(f"{meta_path} is cache version {meta.get('version')!r}, expected "
-                            f"{CACHE_VERSION}; rebuild it with `bodyformer prepare`.")
-        try:
-            arrays = np.load(npz_path, allow_pickle=False)
-            files = set(arrays.files)
-            clips = []
-            for i, info in enumerate(meta.get("clips", [])):
-                if info.get("split", "train") not in splits:
-                    continue
-                clips.append(_load_clip(arrays, files, i, info, npz_path, speech_view))
-            stats = {k: np.asarray(arrays[k], np.float32)
-                     for k in ("pose_mean", "pose_std", "speech_mean", "speech_std")}
-            pca = None
-            if "pca_mean" in files and "pca_components" in files:
-                pca = {"mean": np.asarray(arrays["pca_mean"], np.float32),
-                       "components": np.asarray(arrays["pca_components"], np.float32)}
-        except KeyError as exc:
-            raise UserError(f"{npz_path} lacks the array {exc}; rebuild the cache.") from None
-        except (OSError, ValueError) as exc:
-            raise UserError(f"{npz_path} cannot be read ({exc}); rebuild the cache.") from None
-        if speech_view == "offline" and not any(k.endswith("_speech_offline") for k in files):
-            speech_view = "live"                  # a cache without the offline view: what was read
-        data = cls(clips=clips, pca=pca, skeleton=meta.get("skeleton") or {}, speech_view=speech_view,
-                   keyword_classes=list(meta.get("keyword_classes") or []), **stats)
-        for c in data.clips:
-            if c["has_pose"] and c["pose"].shape[1] != data.pose_dim:
-                raise UserError(f"{npz_path}: clip {c['name']!r} has pose dim {c['pose'].shape[1]}, "
-                                f"statistics have {data.pose_dim}.")
-            if c["has_speech"] and c["speech"].shape[1] != data.speech_dim:
-                raise UserError(f"{npz_path}: clip {c['name']!r} has speech dim "
-                                f"{c['speech'].shape[1]}, statistics have {data.speech_dim}.")
-        return data
-
-    def save(self, cache_dir, splits: list | None = None, extra_meta: dict | None = None) -> None:
-        """Write this data in the cache layout (all clips; `splits` names each clip's split)."""
-        cache_dir = Path(cache_dir)
-        cache_dir.mkdir(parents=True, exist_ok=True)
-        arrays = {**self.stats()}
-        if self.pca is not None:
-            arrays["pca_mean"] = self.pca["mean"]
-            arrays["pca_components"] = self.pca["components"]
-        infos = []
-        for i, c in enumerate(self.clips):
-            T = len(c["modes"])
-            info = {"name": c.get("name", f"clip{i}"), "frames": T,
-                    "split": (splits[i] if splits else "train"),
-                    "has_speech": bool(c["has_speech"]), "has_pose": bool(c["has_pose"])}
-            infos.append(info)
-            arrays[f"clip{i}_modes"] = np.asarray(c["modes"], np.int64)
-            if "lexicon" in c:
-                arrays[f"clip{i}_lexicon"] = np.asarray(c["lexicon"], np.float32)
-            if c.get("keyword") is not None:
-                arrays[f"clip{i}_keyword"] = np.asarray(c["keyword"], np.int64)
-            arrays[f"clip{i}_tprime"] = np.asarray(c["tprime"], np.int64)
-            if c["has_speech"]:
-                arrays[f"clip{i}_speech"] = np.asarray(c["speech"], np.float32)
-            if c["has_pose"]:
-                arrays[f"clip{i}_pose"] = np.asarray(c["pose"], np.float32)
-        meta = {"format": CACHE_FORMAT, "version": CACHE_VERSION, "fps": 20,
-                "speech_dim": self.speech_dim, "mel_dim": 27, "pose_dim": self.pose_dim,
-                "clips": infos, "skeleton": self.skeleton, "keyword_classes": list(self.keyword_classes),
-                **(extra_meta or {})}
-        tmp = cache_dir / "data.tmp.npz"
-        np.savez(tmp, **arrays)
-        os.replace(tmp, cache_dir / "data.npz")
-        tmp_meta = cache_dir / "meta.json.tmp"
-        tmp_meta.write_text(json.dumps(meta, indent=1))
-        os.replace(tmp_meta, cache_dir / "meta.json")
-
-
-def _load_clip(arrays, files, i, info, npz_path, speech_view: str = "live") -> dict:
-    has_speech = bool(info.get("has_speech", True))
-    has_pose = bool(info.get("has_pose", True))
-    key = f"clip{i}_speech_offline" if speech_view == "offline" and f"clip{i}_speech_offline" in files \
-        else f"clip{i}_speech"
-    speech = np.asarray(arrays[key], np.float32) if has_speech else None
-    pose = np.asarray(arrays[f"clip{i}_pose"], np.float32) if has_pose else None
-    T = len(speech) if speech is not None else len(pose) if pose is not None else 0
-    if f"clip{i}_modes" in files:
-        modes = np.asarray(arrays[f"clip{i}_modes"], np.int64)
-        tprime = np.asarray(arrays[f"clip{i}_tprime"], np.int64)
-    else:
-        modes = np.zeros(T, np.int64)
-        tprime = np.minimum(np.arange(T), TPRIME_CAP)
-    lengths = {len(a) for a in (speech, pose, modes, tprime) if a is not None}
-    if len(lengths) != 1:
-        raise UserError(f"{npz_path}: clip {i} ({info.get('name')!r}) has arrays of different lengths.")
-    for name, a in (("speech", speech), ("pose", pose)):
-        if a is not None and not np.isfinite(a).all():
-            raise UserError(f"{npz_path}: clip {i} ({info.get('name')!r}) {name} is not finite.")
-    lexicon = np.asarray(arrays[f"clip{i}_lexicon"], np.float32) if f"clip{i}_lexicon" in files \
-        else np.zeros(T, np.float32)                  # a cache from before the lexicon mask
-    keyword = np.asarray(arrays[f"clip{i}_keyword"], np.int64) if f"clip{i}_keyword" in files \
-        else None                                     # a cache from before the keyword labels
-    far = None                                       # the live view at lookahead 20 (live runs only)
-    if has_speech and speech_view == "live" and f"clip{i}_speech_far" in files:
-        far = np.asarray(arrays[f"clip{i}_speech_far"], np.float32)
-    return {"name": info.get("name", f"clip{i}"), "speech": speech, "modes": modes, "tprime": tprime,
-            "pose": pose, "has_speech": has_speech, "has_pose": has_pose, "lexicon": lexicon,
-            "keyword": keyword, "speech_far": far}
-
-
-# -- crops ------------------------------------------------------------------------------------
-
-def _augment_mel(speech: np.ndarray, mel_dim: int, rng: np.random.Generator, babble_mel) -> np.ndarray:
-    """``--augment``: the feature-domain chain of model/augment.py on the crop's raw log-mel columns.
-
-    Room (RT60 0.2-0.8 s), noise (white / pink / babble from another training clip's mel, 0-30 dB SNR),
-    device band (telephone / laptop) and gain (+-12 dB), each drawn per crop; tempo and pitch have no
-    honest feature-domain form and are not applied. Word features, modes and poses are untouched."""
-    from bodyformer.model import augment as A
-
-    spec = A.draw_spec(rng, babble=babble_mel is not None, time_and_pitch=False)
-    out = speech.copy()
-    out[:, :mel_dim] = A.augment_log_mel(speech[:, :mel_dim], spec, rng, babble_mel)
-    return out
-
-
-def word_noise(words: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
-    """``--word-noise``: add N(0, sigma^2) to the z-scored word features, one draw per word.
-
-    words: (T, D) z-scored word columns of a crop; a word is a run of frames with the same vector, so
-    the noise is constant over a word (a word seen in another context moves as a whole). The caller
-    keeps frames without a word as they were. Returns a new array."""
-    out = words.copy()
-    if sigma <= 0 or words.shape[0] == 0:
-        return out
-    change = np.ones(words.shape[0], bool)
-    change[1:] = np.any(words[1:] != words[:-1], axis=1)
-    word_id = np.cumsum(change) - 1
-    noise = rng.normal(0.0, sigma, (int(word_id[-1]) + 1, words.shape[1])).astype(np.float32)
-    return out + noise[word_id]
-
-
-def piece_onsets(keyword: np.ndarray, modes: np.ndarray) -> np.ndarray:
-    """Frames where a piece of a spliced spotter sequence may begin: frame 0, each start of a lexicon
-    word's label run (keyword changes to a class > 0) and each start of speech after silence (mode 0
-    -> speaking)."""
-    k, m = np.asarray(keyword), np.asarray(modes)
-    word = np.flatnonzero((k[1:] > 0) & (k[1:] != k[:-1])) + 1
-    speech = np.flatnonzero((m[1:] > 0) & (m[:-1] == 0)) + 1
-    return np.unique(np.concatenate([[0], word, speech])).astype(np.int64)
-
-
-def splice_pieces(sources: list, seq_frames: int, rng: np.random.Generator, augment_piece=None,
-                  extra: list = (), extra_share: float = 0.0):
-    """--keyword-splice: one spotter training sequence of seq_frames frames made of pieces of random
-    clips, each starting just before a word onset, so that the spotter hears each word after some
-    other clip's context and cannot name the class from the sentence it was recorded in (trained on
-    whole sentences it learns them: 97 % on training sentences, 58 % on new ones).
-
-    sources: (speech (T, D) raw, keyword (T,) labels, onsets from piece_onsets) per clip;
-    augment_piece(piece) -> piece, optional, is applied to each piece (a room, a device per piece);
-    extra: more sources of the same form (--keyword-data), each piece drawn from them with probability
-    extra_share (no draw is made without them, so the sequence is then as before).
-    Returns (speech (seq_frames, D) raw, keyword (seq_frames,)): the pieces back to back."""
-    lo, hi = KEYWORD_PIECE_FRAMES
-    parts, labels, n = [], [], 0
-    while n < seq_frames:
-        pool = extra if len(extra) and rng.random() < extra_share else sources
-        speech, keyword, onsets = pool[int(rng.integers(len(pool)))]
-        start = max(0, int(rng.choice(onsets)) - int(rng.integers(0, KEYWORD_PIECE_LEAD)))
-        piece = speech[start:start + int(rng.integers(lo, hi))]
-        if not len(piece):
-            continue
-        parts.append(augment_piece(piece) if augment_piece is not None else piece)
-        labels.append(keyword[start:start + len(piece)])
-        n += len(piece)
-    return (np.concatenate(parts)[:seq_frames].astype(np.float32),
-            np.concatenate(labels)[:seq_frames].astype(np.int64))
-
-
-def keyword_data_sources(dataset, speech_mean: np.ndarray, mel_dim: int, classes: list) -> list:
-    """--keyword-data: the clips of a keyword corpus (`bodyformer corpus keywords`: wav/ + tsv/) as
-    splice sources (speech (T, D) raw, keyword (T,), onsets): the log-mel in the mel columns, the
-    other columns at the training mean (the spotter reads only the mel), labels as `prepare` makes them
-    (prepare.keyword_frames; `classes`, the cache's keyword_classes, must be the lexicon's), pieces
-    starting at frame 0 and at each lexicon word."""
-    from bodyformer.model.data.prepare import keyword_frames
-    from bodyformer.model.speech.audio import SAMPLE_RATE_HZ, read_wav
-    from bodyformer.model.speech.mel import log_mel
-    from bodyformer.model.speech.transcripts import read_transcript
-
-    from bodyformer.model.corpus.lexicon import load_lexicon
-
-    wavs = sorted((Path(dataset) / "wav").glob("*.wav"))
-    if not wavs:
-        raise UserError(f"--keyword-data {dataset} has no wav/*.wav; make it with `bodyformer corpus keywords`.")
-    lexicon_classes = load_lexicon().classes           # what keyword_frames numbers from 1
-    if list(classes) != list(lexicon_classes):
-        raise UserError(f"--keyword-data labels the lexicon's classes ({', '.join(lexicon_classes)}) but the "
-                        f"cache's are {', '.join(classes) or 'none'}; prepare the cache with today's lexicon.")
-    sources = []
-    for wav in wavs:
-        tsv = wav.parent.parent / "tsv" / f"{wav.stem}.tsv"
-        if not tsv.is_file():
-            raise UserError(f"--keyword-data: {wav.name} has no transcript {tsv}.")
-        audio, sr = read_wav(wav)
-        if sr != SAMPLE_RATE_HZ:
-            raise UserError(f"--keyword-data: {wav} is {sr} Hz; the keyword corpus is {SAMPLE_RATE_HZ} Hz.")
-        mel = log_mel(audio)
-        speech = np.tile(np.asarray(speech_mean, np.float32), (len(mel), 1))
-        speech[:, :mel_dim] = mel
-        keyword, _ = keyword_frames(read_transcript(tsv), len(mel))
-        sources.append((speech, keyword, piece_onsets(keyword, np.zeros(len(mel), np.int64))))
-    return sources
-
-
-def _crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, augment: float = 0.0,
-                  word_sigma: float = 0.0, word_dropout: float = 0.0, keyword_splice: float = 0.0,
-                  keyword_extra: list = ()):
-    import torch
-
-    class Crops(torch.utils.data.Dataset):
-        """Windows of seq_frames (hop seq_frames/2, jittered per epoch), normalised, padded."""
-
-        def __init__(self):
-            self.hop = max(1, seq_frames // 2)
-            self.epoch = 0
-            self.items = []
-            for ci, c in enumerate(clips):
-                T = len(c["modes"])
-                for s in range(0, max(1, T - seq_frames + 1), self.hop):
-                    self.items.append((ci, s))
-            self.speech_dim, self.pose_dim = data.speech_dim, data.pose_dim
-            self.splice_sources = [(c["speech"], c["keyword"], piece_onsets(c["keyword"], c["modes"]))
-                                   for c in clips if c["has_speech"] and c.get("keyword") is not None] \
-                if keyword_splice > 0 else []
-
-        def set_epoch(self, epoch: int):
-            self.epoch = int(epoch)
-
-        def __len__(self):
-            return len(self.items)
-
-        def __getitem__(self, idx):
-            ci, s = self.items[idx]
-            c = clips[ci]
-            T = len(c["modes"])
-            rng = np.random.default_rng([seed, self.epoch, idx])
-            s = int(min(max(0, T - seq_frames), s + rng.integers(0, self.hop)))
-            e = min(T, s + seq_frames)
-            n, S = e - s, seq_frames
-            speech = np.zeros((S, self.speech_dim), np.float32)
-            pose = np.zeros((S, self.pose_dim), np.float32)
-            prev = np.zeros((S, self.pose_dim), np.float32)
-            far = None
-            if c["has_speech"]:
-                raw = c["speech"][s:e]
-                if augment > 0 and rng.random() < augment:
-                    arng = np.random.default_rng([seed, self.epoch, idx, 7])
-                    donors = [k for k, d in enumerate(clips) if d["has_speech"] and k != ci]
-                    babble = clips[donors[arng.integers(len(donors))]]["speech"][:, :27] if donors else None
-                    raw = _augment_mel(raw, 27, arng, babble)
-                speech[:n] = (raw - data.speech_mean) / data.speech_std
-                if c.get("speech_far") is not None:     # same (augmented) audio, the far word view
-                    far = speech.copy()
-                    far[:n, 27:] = (c["speech_far"][s:e, 27:] - data.speech_mean[27:]) / data.speech_std[27:]
-                if word_dropout > 0 and np.random.default_rng([seed, self.epoch, idx, 13]).random() < word_dropout:
-                    # no recognised word reaches this crop (as at 50 ms lookahead, where words come late):
-                    # the words' raw features are zero, as on frames without a word
-                    no_word = -data.speech_mean[27:] / data.speech_std[27:]
-                    speech[:n, 27:] = no_word
-                    if far is not None:
-                        far[:n, 27:] = no_word
-                if word_sigma > 0:
-                    present = np.any(raw[:, 27:] != 0, axis=1)
-                    noisy = word_noise(speech[:n, 27:], word_sigma, np.random.default_rng([seed, self.epoch, idx, 11]))
-                    speech[:n, 27:][present] = noisy[present]
-            if c["has_pose"]:
-                p = (c["pose"][max(0, s - 1):e] - data.pose_mean) / data.pose_std
-                pose[:n] = p[-n:]
-                if s > 0:
-                    prev[:n] = p[:n]
-                else:
-                    prev[1:n] = p[:n - 1]
-            if far is None:
-                far = speech
-            modes = np.zeros(S, np.int64)
-            tprime = np.zeros(S, np.int64)
-            modes[:n], tprime[:n] = c["modes"][s:e], c["tprime"][s:e]
-            valid = np.zeros(S, bool)
-            valid[:n] = True
-            lexicon = np.zeros(S, np.float32)
-            if "lexicon" in c:
-                lexicon[:n] = c["lexicon"][s:e]
-            keyword = np.zeros(S, np.int64)
-            if c.get("keyword") is not None:
-                keyword[:n] = c["keyword"][s:e]
-            is_start = np.zeros(S, bool)
-            is_start[0] = s == 0
-            item = {"speech": speech, "pose": pose, "prev_pose": prev, "modes": modes,
-                    "tprime": tprime, "valid": valid, "is_start": is_start, "lexicon": lexicon,
-                    "keyword": keyword, "speech_far": far}
-            if self.splice_sources:
-                item["splice_speech"], item["splice_keyword"] = self._spliced(idx)
-            return item
-
-        def _spliced(self, idx):
-            """The item's spliced spotter sequence (splice_pieces), normalised; each piece augmented
-            with probability `augment`, as crops are."""
-            srng = np.random.default_rng([seed, self.epoch, idx, 17])
-
-            def augment_piece(piece):
-                if augment > 0 and srng.random() < augment:
-                    donor = self.splice_sources[int(srng.integers(len(self.splice_sources)))][0]
-                    return _augment_mel(piece, 27, srng, donor[:, :27])
-                return piece
-            raw, keyword = splice_pieces(self.splice_sources, seq_frames, srng, augment_piece,
-                                         keyword_extra, KEYWORD_DATA_SHARE)
-            return (raw - data.speech_mean) / data.speech_std, keyword
-
-    return Crops()
 
 
 # -- one training step as a module (so DDP sees every stage's forward) ------------------------
@@ -631,7 +229,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(rooms, noise, devices, gain in the mel domain: model/augment.py); default 0")
     parser.add_argument("--word-noise", type=float, default=0.0, metavar="SIGMA",
                         help="add Gaussian noise of this standard deviation to each word's z-scored "
-                             "features, one draw per word (train.word_noise), against fitting the exact "
+                             "features, one draw per word (word_noise in model/data/crops.py), against fitting the exact "
                              "vector of each training context (tried: it did not lift the semantics "
                              "rate, docs/RESULTS.md); default 0")
     parser.add_argument("--motion-dropout", type=float, default=DROPOUT_END, metavar="P",
@@ -668,7 +266,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the spotter learns words, not training sentences) + (1 - P) x its loss on the "
                              "crops; default 0 (crops only)")
     parser.add_argument("--keyword-data", default=None, metavar="DIR",
-                        help="with --keyword-splice: cut a share of the spliced pieces (train.KEYWORD_DATA_SHARE) "
+                        help="with --keyword-splice: cut a share of the spliced pieces (KEYWORD_DATA_SHARE in model/data/crops.py) "
                              "from this keyword corpus (`bodyformer corpus keywords`: every lexicon word in the "
                              "training voices), so the spotter hears words the training sentences lack")
     parser.add_argument("--keyword-reset", action="store_true",
@@ -964,7 +562,7 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
     splice = float(getattr(args, "keyword_splice", 0.0)) if stage == "crossmodal" else 0.0
     extra = keyword_data_sources(args.keyword_data, data.speech_mean, cfg.mel_dim, data.keyword_classes) \
         if splice > 0 and getattr(args, "keyword_data", None) else []
-    dataset = _crop_dataset(data, clips, args.seq_frames, args.seed, float(getattr(args, "augment", 0.0)),
+    dataset = crop_dataset(data, clips, args.seq_frames, args.seed, float(getattr(args, "augment", 0.0)),
                             float(getattr(args, "word_noise", 0.0)), float(getattr(args, "word_dropout", 0.0)),
                             splice, extra)
     if dist_info.world > 1:

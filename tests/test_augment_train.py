@@ -2,7 +2,8 @@
 import numpy as np
 
 from bodyformer.model.speech.mel import log_mel
-from bodyformer.model.train import TrainingData, _crop_dataset
+from bodyformer.model.data.cache import TrainingData
+from bodyformer.model.data.crops import crop_dataset
 
 
 def _data():
@@ -22,9 +23,9 @@ def _data():
 
 def test_augmented_crops_differ_in_the_mel_only_and_repeat_for_a_seed():
     data = _data()
-    plain = _crop_dataset(data, data.clips, 80, seed=3)
-    aug = _crop_dataset(data, data.clips, 80, seed=3, augment=1.0)
-    again = _crop_dataset(data, data.clips, 80, seed=3, augment=1.0)
+    plain = crop_dataset(data, data.clips, 80, seed=3)
+    aug = crop_dataset(data, data.clips, 80, seed=3, augment=1.0)
+    again = crop_dataset(data, data.clips, 80, seed=3, augment=1.0)
     changed = 0
     for i in range(len(plain)):
         a, b, c = plain[i], aug[i], again[i]

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -65,7 +64,7 @@ def test_keyword_corpus_speaks_lexicon_words_in_training_voices_and_words_only(t
 
 @needs_espeak
 def test_keyword_data_sources_label_the_lexicon_words_on_their_frames(tmp_path):
-    from bodyformer.model import train as train_mod
+    from bodyformer.model.data import crops
     from bodyformer.model.speech.audio import read_wav
     from bodyformer.model.speech.mel import log_mel
     from bodyformer.model.speech.words import word_frame_span
@@ -74,7 +73,7 @@ def test_keyword_data_sources_label_the_lexicon_words_on_their_frames(tmp_path):
     out = tmp_path / "kw"
     assert main(["corpus", "keywords", "--corpus", str(corpus), "--out", str(out), "--clips", "2"]) == 0
     mean = np.linspace(-1.0, 1.0, 59).astype(np.float32)
-    sources = train_mod.keyword_data_sources(out, mean, 27, load_lexicon().classes)
+    sources = crops.keyword_data_sources(out, mean, 27, load_lexicon().classes)
     assert len(sources) == 2
     lexicon = load_lexicon()
     for (speech, keyword, onsets), name in zip(sources, ("kw_0000", "kw_0001")):
@@ -99,7 +98,7 @@ def test_keyword_corpus_bad_input_is_a_one_line_error(tmp_path, capsys):
     (tmp_path / "manifest.json").write_text(json.dumps({"format": "something-else"}))
     assert main(["corpus", "keywords", "--corpus", str(tmp_path), "--out", str(tmp_path / "kw")]) == 2
     assert "corpus build" in capsys.readouterr().err
-    from bodyformer.model import train as train_mod
+    from bodyformer.model.data import crops
     from bodyformer.model.errors import UserError
     with pytest.raises(UserError, match="corpus keywords"):
-        train_mod.keyword_data_sources(tmp_path, np.zeros(59, np.float32), 27, load_lexicon().classes)
+        crops.keyword_data_sources(tmp_path, np.zeros(59, np.float32), 27, load_lexicon().classes)

@@ -10,7 +10,7 @@ import pytest
 from bodyformer.model.data.layouts import detect_layout, list_clips
 from bodyformer.model.data.prepare import prepare
 from bodyformer.model.errors import UserError
-from bodyformer.model.train import TrainingData
+from bodyformer.model.data.cache import TrainingData
 
 from datasets import make_tiny_dataset
 

@@ -10,7 +10,8 @@ from bodyformer.model import losses
 from bodyformer.model.checkpoint import load_checkpoint
 from bodyformer.model.errors import UserError
 from bodyformer.model import train as train_mod
-from bodyformer.model.train import TrainingData
+from bodyformer.model.data import crops as crop_mod
+from bodyformer.model.data.cache import TrainingData
 
 from datasets import write_corpus_manifest
 from engines import espeak_missing
@@ -276,19 +277,19 @@ def test_word_noise_moves_each_word_as_a_whole_and_is_seeded():
     words = np.zeros((12, 4), np.float32)
     words[2:5] = rng.normal(size=4)
     words[5:9] = rng.normal(size=4)
-    a = train_mod.word_noise(words, 0.5, np.random.default_rng(3))
-    b = train_mod.word_noise(words, 0.5, np.random.default_rng(3))
+    a = crop_mod.word_noise(words, 0.5, np.random.default_rng(3))
+    b = crop_mod.word_noise(words, 0.5, np.random.default_rng(3))
     np.testing.assert_array_equal(a, b)
     delta = a - words
     assert np.allclose(delta[2:5], delta[2]) and np.allclose(delta[5:9], delta[5])
     assert not np.allclose(delta[2], delta[5])
     assert 0.05 < np.abs(delta).mean() < 2.0
-    np.testing.assert_array_equal(train_mod.word_noise(words, 0.0, np.random.default_rng(3)), words)
+    np.testing.assert_array_equal(crop_mod.word_noise(words, 0.0, np.random.default_rng(3)), words)
 
     data = synthetic_data(n_clips=2)
-    plain = train_mod._crop_dataset(data, data.clips, 48, seed=1)
-    noisy = train_mod._crop_dataset(data, data.clips, 48, seed=1, word_sigma=0.5)
-    again = train_mod._crop_dataset(data, data.clips, 48, seed=1, word_sigma=0.5)
+    plain = crop_mod.crop_dataset(data, data.clips, 48, seed=1)
+    noisy = crop_mod.crop_dataset(data, data.clips, 48, seed=1, word_sigma=0.5)
+    again = crop_mod.crop_dataset(data, data.clips, 48, seed=1, word_sigma=0.5)
     p, n = plain[0]["speech"], noisy[0]["speech"]
     np.testing.assert_array_equal(n, again[0]["speech"])
     np.testing.assert_array_equal(p[:, :27], n[:, :27])          # audio untouched
@@ -318,7 +319,7 @@ def test_lexicon_weight_and_the_far_word_view_reach_the_loss(tiny_config, tmp_pa
     data.save(cache)
     loaded = TrainingData.load(cache)
     assert loaded.clips[0]["lexicon"].sum() > 0 and loaded.clips[0]["speech_far"] is None   # not saved
-    crops = train_mod._crop_dataset(data, data.clips, 48, seed=1)
+    crops = crop_mod.crop_dataset(data, data.clips, 48, seed=1)
     item = crops[0]
     assert item["lexicon"].sum() > 0
     np.testing.assert_array_equal(item["speech_far"][:, :27], item["speech"][:, :27])
@@ -384,8 +385,8 @@ def test_keyword_weight_trains_a_spotter_and_fine_tunes_add_one(tiny_config, tmp
 
 def test_word_dropout_removes_every_word_of_some_crops_and_keeps_the_audio():
     data = synthetic_data(n_clips=2)
-    plain = train_mod._crop_dataset(data, data.clips, 48, seed=3)
-    dropped = train_mod._crop_dataset(data, data.clips, 48, seed=3, word_dropout=0.5)
+    plain = crop_mod.crop_dataset(data, data.clips, 48, seed=3)
+    dropped = crop_mod.crop_dataset(data, data.clips, 48, seed=3, word_dropout=0.5)
     no_word = -data.speech_mean[27:] / data.speech_std[27:]
     gone = kept = 0
     for i in range(len(plain)):
@@ -410,7 +411,7 @@ def test_piece_onsets_are_word_label_starts_and_speech_starts():
     keyword = np.array([0, 0, 2, 2, 0, 1, 1, 3, 0, 0])
     modes = np.array([0, 1, 1, 1, 0, 0, 2, 2, 2, 0])
     # frame 0; label runs of a class start at 2, 5 and 7 (1 -> 3 is a new word); speech starts at 1 and 6
-    assert train_mod.piece_onsets(keyword, modes).tolist() == [0, 1, 2, 5, 6, 7]
+    assert crop_mod.piece_onsets(keyword, modes).tolist() == [0, 1, 2, 5, 6, 7]
 
 
 def test_splice_pieces_cut_real_clip_pieces_that_keep_their_labels_and_are_seeded():
@@ -423,13 +424,13 @@ def test_splice_pieces_cut_real_clip_pieces_that_keep_their_labels_and_are_seede
         speech = np.zeros((T, 5), np.float32)
         speech[:, 0], speech[:, 1] = c, np.arange(T)                 # which clip, which frame
         keyword = (rng.random(T) < 0.3).astype(np.int64) * rng.integers(1, 4, T)
-        sources.append((speech, keyword, train_mod.piece_onsets(keyword, np.ones(T, np.int64))))
-    seq, labels = train_mod.splice_pieces(sources, 150, np.random.default_rng(5))
+        sources.append((speech, keyword, crop_mod.piece_onsets(keyword, np.ones(T, np.int64))))
+    seq, labels = crop_mod.splice_pieces(sources, 150, np.random.default_rng(5))
     assert seq.shape == (150, 5) and labels.shape == (150,)
-    seq2, labels2 = train_mod.splice_pieces(sources, 150, np.random.default_rng(5))
+    seq2, labels2 = crop_mod.splice_pieces(sources, 150, np.random.default_rng(5))
     np.testing.assert_array_equal(seq, seq2)
     np.testing.assert_array_equal(labels, labels2)
-    lo, hi = train_mod.KEYWORD_PIECE_FRAMES
+    lo, hi = crop_mod.KEYWORD_PIECE_FRAMES
     cuts = [0] + [t for t in range(1, 150) if seq[t, 0] != seq[t - 1, 0] or seq[t, 1] != seq[t - 1, 1] + 1] + [150]
     assert len(cuts) > 3                                            # several pieces, from several clips
     assert len({int(seq[a, 0]) for a in cuts[:-1]}) > 1
@@ -437,7 +438,7 @@ def test_splice_pieces_cut_real_clip_pieces_that_keep_their_labels_and_are_seede
         clip, start = int(seq[a, 0]), int(seq[a, 1])
         speech, keyword, onsets = sources[clip]
         assert b - a < hi and (b - a >= lo or b == 150 or start + (b - a) == len(speech))
-        assert any(0 <= o - start < train_mod.KEYWORD_PIECE_LEAD for o in onsets)
+        assert any(0 <= o - start < crop_mod.KEYWORD_PIECE_LEAD for o in onsets)
         np.testing.assert_array_equal(labels[a:b], keyword[start:start + b - a])
 
 
@@ -453,15 +454,15 @@ def test_splice_pieces_draw_the_extra_share_from_the_keyword_data():
             out.append((speech, keyword, np.arange(0, T, 10)))
         return out
     corpus, extra = sources(1), sources(2)
-    _, only_extra = train_mod.splice_pieces(corpus, 300, np.random.default_rng(3), extra=extra, extra_share=1.0)
-    _, only_corpus = train_mod.splice_pieces(corpus, 300, np.random.default_rng(3), extra=extra, extra_share=0.0)
+    _, only_extra = crop_mod.splice_pieces(corpus, 300, np.random.default_rng(3), extra=extra, extra_share=1.0)
+    _, only_corpus = crop_mod.splice_pieces(corpus, 300, np.random.default_rng(3), extra=extra, extra_share=0.0)
     assert set(only_extra.tolist()) == {2} and set(only_corpus.tolist()) == {1}
-    seq, mixed = train_mod.splice_pieces(corpus, 3000, np.random.default_rng(3), extra=extra, extra_share=0.5)
+    seq, mixed = crop_mod.splice_pieces(corpus, 3000, np.random.default_rng(3), extra=extra, extra_share=0.5)
     starts = [0] + [t for t in range(1, 3000) if seq[t, 1] != seq[t - 1, 1] + 1 or seq[t, 0] != seq[t - 1, 0]]
     share = np.mean([seq[t, 0] == 2 for t in starts])
     assert 0.35 < share < 0.65                                       # ~half the pieces, drawn per piece
-    before, _ = train_mod.splice_pieces(corpus, 150, np.random.default_rng(9))
-    after, _ = train_mod.splice_pieces(corpus, 150, np.random.default_rng(9), extra=[], extra_share=0.5)
+    before, _ = crop_mod.splice_pieces(corpus, 150, np.random.default_rng(9))
+    after, _ = crop_mod.splice_pieces(corpus, 150, np.random.default_rng(9), extra=[], extra_share=0.5)
     np.testing.assert_array_equal(before, after)
 
 
@@ -481,8 +482,8 @@ def test_keyword_data_gives_spliced_pieces_from_the_keyword_corpus(tiny_config, 
         mel = c["speech"][:, :27]
         c["keyword"] = np.where(mel[:, 1] > np.quantile(mel[:, 1], 0.7), 1 + (mel[:, 0] > np.median(mel[:, 0])), 0)
     data.keyword_classes = load_lexicon().classes
-    extra = train_mod.keyword_data_sources(kw, data.speech_mean, 27, data.keyword_classes)
-    crops = train_mod._crop_dataset(data, data.clips, 64, seed=1, keyword_splice=1.0, keyword_extra=extra)
+    extra = crop_mod.keyword_data_sources(kw, data.speech_mean, 27, data.keyword_classes)
+    crops = crop_mod.crop_dataset(data, data.clips, 64, seed=1, keyword_splice=1.0, keyword_extra=extra)
     labels = np.concatenate([crops[i]["splice_keyword"] for i in range(len(crops))])
     assert (labels > 2).any()
     cache = tmp_path / "cache"
@@ -510,10 +511,10 @@ def test_keyword_splice_trains_the_spotter_on_spliced_sequences(tiny_config, tmp
         mel = c["speech"][:, :27]
         c["keyword"] = np.where(mel[:, 1] > np.quantile(mel[:, 1], 0.7), 1 + (mel[:, 0] > np.median(mel[:, 0])), 0)
     data.keyword_classes = ["bow", "wave"]
-    crops = train_mod._crop_dataset(data, data.clips, 32, seed=1, keyword_splice=1.0)
+    crops = crop_mod.crop_dataset(data, data.clips, 32, seed=1, keyword_splice=1.0)
     item = crops[0]
     assert item["splice_speech"].shape == (32, data.speech_dim) and item["splice_keyword"].shape == (32,)
-    assert "splice_speech" not in train_mod._crop_dataset(data, data.clips, 32, seed=1)[0]
+    assert "splice_speech" not in crop_mod.crop_dataset(data, data.clips, 32, seed=1)[0]
     cache = tmp_path / "cache"
     data.save(cache)
     run = tmp_path / "run"
@@ -580,7 +581,7 @@ def _keyword_data_batch_and_config():
         mel = c["speech"][:, :27]
         c["keyword"] = np.where(mel[:, 1] > np.quantile(mel[:, 1], 0.7), 1, 0)
     data.keyword_classes = ["bow"]
-    crops = train_mod._crop_dataset(data, data.clips, 32, seed=0)
+    crops = crop_mod.crop_dataset(data, data.clips, 32, seed=0)
     batch = {k: torch.as_tensor(np.stack([crops[i][k] for i in range(4)])) for k in crops[0]}
     torch.manual_seed(0)
     return data, batch, ModelConfig(**TINY, pose_dim=POSE_DIM, speech_dim=59, n_keyword_classes=1,

@@ -21,7 +21,7 @@ around a lexicon word are then no cue to it, only its sound is. A clip is CARRIE
 with 0.2-1.2 s pauses. Everything is drawn from ``numpy.random.default_rng([seed, 99, clip_index])``,
 so the same seed gives the same files.
 
-`bodyformer train --keyword-data DATASET` uses it as extra pieces for `--keyword-splice` (model/train.py).
+`bodyformer train --keyword-data DATASET` uses it as extra pieces for `--keyword-splice` (model/data/crops.py).
 """
 from __future__ import annotations
 

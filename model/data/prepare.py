@@ -16,7 +16,7 @@ files' sizes and modification times, so a second run only reassembles.
 The PCA of the word embeddings is fitted on the training split (Decision 12) unless one
 is given (`pca_state`, e.g. from a checkpoint); a cache made with another PCA is rebuilt.
 
-Cache layout: exactly the one train.py documents (TrainingData), plus, per clip i,
+Cache layout: exactly the one model/data/cache.py documents (TrainingData), plus, per clip i,
 clip{i}_speech_offline (T, 59) (every word on the frames it spans: the offline model's view),
 clip{i}_vad (T,), clip{i}_word_frames (N, 2) [first, stop), clip{i}_word_end_s (N,) and
 clip{i}_lexicon (T,) float32, 1 on the frames within LEXICON_WINDOW_S of a lexicon word's onset
@@ -43,11 +43,10 @@ from pathlib import Path
 
 import numpy as np
 
+from bodyformer.model.data.cache import CACHE_FORMAT, CACHE_VERSION
 from bodyformer.model.data.layouts import ClipFiles, detect_layout, list_clips
 from bodyformer.model.errors import UserError
 
-CACHE_FORMAT = "bodyformer-cache"
-CACHE_VERSION = 1
 FEATURE_VERSION = 2  # bump when a per-clip feature changes meaning (2: predictions never guess a lexicon word)
 N_PREDICTED = 3
 FAR_LOOKAHEAD = 20  # frames: the second live word view, for training batches drawn with a long lookahead
