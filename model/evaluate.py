@@ -53,6 +53,8 @@ Metrics (model/metrics.py; positions in metres at 20 fps):
                    causal speaking modes of the clip's clean audio: the mode rule joins the short gaps
                    between words into speech, so "silence" means a pause, not a stop consonant
     diversity_cm   mean joint distance between motions of two seeds (models only)
+    diversity_upper_cm  the same on the upper body in the hips' frame (fgd_upper's view): how far
+                   the seeds' gestures differ, without their stance and where they stand
     beat_alignment kinematic beats vs audio onsets (Li et al. 2021), mean over kinematic beats
     semantics      gesture-semantics rate with its chance level (semantics_rate; null when the corpus
                    semantics measure is not available or the split has no lexicon words), its 95 %
@@ -479,7 +481,7 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
     extractor) for fgd_upper, or None."""
     from bodyformer.model import metrics as M
 
-    fgd, fgd_upper, maje, maje_w, div, div_w = [], [], [], [], [], []
+    fgd, fgd_upper, maje, maje_w, div, div_upper, div_w = [], [], [], [], [], [], []
     fgd_by_clip, fgd_upper_by_clip = [], []      # each clip's mean over seeds (for the intervals)
     feats, speeds, modes = [], [], []
     beat_sum = beat_n = 0.0
@@ -487,10 +489,11 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
         gt_pos, gt_feat, onsets, gt_upper = gt_cache[clip.name]
         decoded = [decoder.clip(p) for p in clip.motions[name]]
         positions = [d.positions_m() for d in decoded]
+        upper_positions = []
         if upper is not None:
             view, upper_extractor = upper
-            mine = [frechet(upper_extractor.features(view.of_clip(d, pos)), gt_upper)
-                    for d, pos in zip(decoded, positions)]
+            upper_positions = [view.of_clip(d, pos) for d, pos in zip(decoded, positions)]
+            mine = [frechet(upper_extractor.features(up), gt_upper) for up in upper_positions]
             fgd_upper += mine
             fgd_upper_by_clip.append(_mean(mine))
         first = len(fgd)
@@ -509,6 +512,8 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
         for i in range(len(positions)):
             for j in range(i + 1, len(positions)):
                 div.append(M.diversity_cm(positions[i], positions[j]))
+                if upper_positions:
+                    div_upper.append(M.diversity_cm(upper_positions[i], upper_positions[j]))
                 div_w.append(len(positions[i]))
         fgd_by_clip.append(_mean(fgd[first:]))
     all_gt = np.concatenate([gt_cache[c.name][1] for c in clips])
@@ -520,6 +525,7 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
         "velocity": _finite(M.per_mode_speed(np.concatenate(speeds), np.concatenate(modes))),
         "speed_ratio": M.speaking_speed_ratio(np.concatenate(speeds), np.concatenate(modes)),
         "diversity_cm": _mean(div, div_w),
+        "diversity_upper_cm": _mean(div_upper, div_w) if div_upper else None,
         "beat_alignment": beat_sum / beat_n if beat_n else 0.0,
         "beats": int(beat_n),
     }, {"fgd": fgd_by_clip, "fgd_upper": fgd_upper_by_clip if upper is not None else None}
@@ -737,7 +743,7 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
                          "predict_words": spec.predict_words if spec else None,
                          "seeds": seeds if name not in BASELINES else 1, **scores}
     for name in BASELINES:
-        results[name]["diversity_cm"] = None
+        results[name]["diversity_cm"] = results[name]["diversity_upper_cm"] = None
     fgd_against_baselines(results, per_clip)
     return {
         "data": str(dataset), "split": split, "tts": tts, "clips": [c.name for c in clips],
@@ -801,7 +807,7 @@ def format_table(result: dict) -> str:
              f"condition {result.get('condition', 'clean')}, clips spoken by {result.get('tts', 'all')}; "
              f"NS/SS/LS frame accuracy of the heard modes "
              f"{_fmt(None if result.get('mode_accuracy') is None else 100 * result['mode_accuracy'], '.1f')} %", ""]
-    head = (f"{'system':<34}{'FGD':>9}{'FGDpool':>9}{'FGDup':>8}{'MAJE cm':>9}{'div cm':>8}{'beat':>7}{'sem':>7}"
+    head = (f"{'system':<34}{'FGD':>9}{'FGDpool':>9}{'FGDup':>8}{'MAJE cm':>9}{'div cm':>8}{'divup':>7}{'beat':>7}{'sem':>7}"
             f"{'NS m/s':>13}{'SS m/s':>13}{'LS m/s':>13}{'sp/sil':>8}")
     lines += [head, "-" * len(head)]
     for name, r in systems.items():
@@ -811,12 +817,14 @@ def format_table(result: dict) -> str:
             vel.append("-" if v["mean"] is None else f"{v['mean']:.2f}±{v['std']:.2f}")
         lines.append(f"{name:<34}{_fmt(r['fgd']):>9}{_fmt(r['fgd_pooled']):>9}{_fmt(r.get('fgd_upper')):>8}"
                      f"{_fmt(r['maje_cm']):>9}"
-                     f"{_fmt(r['diversity_cm']):>8}{_fmt(r['beat_alignment'], '.3f'):>7}"
+                     f"{_fmt(r['diversity_cm']):>8}{_fmt(r.get('diversity_upper_cm')):>7}"
+                     f"{_fmt(r['beat_alignment'], '.3f'):>7}"
                      f"{_fmt(r['semantics_rate']):>7}{vel[0]:>13}{vel[1]:>13}{vel[2]:>13}"
                      f"{_fmt(r['speed_ratio']['ratio']):>8}")
     sem = result["semantics"]
     lines += ["", "FGD: per clip against that clip's ground truth (paired with its speech); FGDpool: whole split "
               "(Yoon et al.); FGDup: per clip, upper body in the hips' frame (no stance).",
+              "div / divup: how far two seeds' motions lie apart, whole body / upper body in the hips' frame.",
               "Velocity: summed joint speed per mode, mean±std (compare with ground_truth).",
               f"gesture semantics (sem): chance {_fmt(sem['chance'])}, always-commonest-class "
               f"{_fmt(sem['majority_rate'])}" if sem["chance"] is not None

@@ -15,7 +15,7 @@ from bodyformer.model.motion_features import (WINDOW_FRAMES, load_extractor, mot
 BIN = Path(sys.executable).parent / "bodyformer"
 STEPS = "150"
 SYSTEM_FIELDS = {"kind", "description", "lookahead_ms", "predict_words", "seeds", "fgd", "fgd_pooled", "fgd_upper", "maje_cm",
-                 "velocity", "speed_ratio", "diversity_cm", "beat_alignment", "beats", "semantics_rate",
+                 "velocity", "speed_ratio", "diversity_cm", "diversity_upper_cm", "beat_alignment", "beats", "semantics_rate",
                  "semantics_events", "semantics_interval95", "semantics_per_class"}
 TOP_FIELDS = {"command", "data", "split", "clips", "audio_s", "frames", "seeds", "variety", "lookahead_ms", "checkpoint",
               "offline_checkpoint", "extractor", "semantics", "ground_truth_velocity", "systems", "wall_s"}
@@ -76,6 +76,7 @@ def test_every_system_and_field_is_there(result):
         assert SYSTEM_FIELDS <= set(r), name
         if r["kind"] == "model":
             assert r["diversity_cm"] > 0, name                        # two seeds, two motions
+            assert r["diversity_upper_cm"] > 0, name                  # ... and two upper bodies
             assert r["seeds"] == 2 and r["lookahead_ms"] in (50, 1000)
             # per-clip FGD over each baseline's on the same clips: the ratio of the means, and an
             # interval over the clips that holds it
@@ -83,7 +84,7 @@ def test_every_system_and_field_is_there(result):
             assert vs["ratio"] == pytest.approx(r["fgd"] / result["systems"]["mean_pose"]["fgd"], rel=1e-6)
             assert vs["interval95"][0] <= vs["ratio"] <= vs["interval95"][1], (name, vs)
         else:
-            assert r["diversity_cm"] is None
+            assert r["diversity_cm"] is None and r["diversity_upper_cm"] is None
     assert result["clips"] == ["clip01", "clip02"]
     assert result["extractor"]["trained_now"] and result["extractor"]["train_clips"] == 1
     # the tiny skeleton has none of the joints the corpus semantics measure reads: null, with the reason
@@ -181,7 +182,7 @@ def test_cli_json_and_table(result, eval_dataset, tiny_checkpoint, capsys):
                  "--max-clips", "1", "--jobs", "1", "--extractor-steps", STEPS, "--quick", "--variety", "0"]) == 0
     table = capsys.readouterr().out
     row = next(ln.split() for ln in table.splitlines() if ln.startswith("streaming_50ms "))
-    assert "variety 0" in table.splitlines()[0] and float(row[5]) < 1e-3, table
+    assert "variety 0" in table.splitlines()[0] and float(row[5]) < 1e-3 and float(row[6]) < 1e-3, table
     assert result["systems"]["streaming_50ms"]["diversity_cm"] > 0.1    # the default differs
 
 
