@@ -38,12 +38,10 @@ Conventions (units in names; all times CLOCK_MONOTONIC, which every process on t
 """
 from __future__ import annotations
 
-import base64
 import importlib
 import importlib.util
 import json
 import os
-import platform
 import socket
 import sys
 import threading
@@ -54,14 +52,15 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.realtime.bench_viewers import Viewers
 from bodyformer.realtime.histogram import Histogram
+from bodyformer.realtime.process_stats import (cpu_time_s, machine_info, process_start_monotonic_ns,
+                                               rss_now_mb, rss_peak_mb)
 
 DEMO_WAV = Path(__file__).resolve().parents[1] / "model" / "assets" / "demo.wav"
 MODEL_FPS = 20
-CLIENT_CONNECT_TIMEOUT_S = 30.0
 DRAIN_BEFORE_STOP_S = 0.5        # let queued poses reach the viewers before the server stops
 EVICT_WAIT_S = 15.0              # at the end, wait at most this long for the stalled viewer's eviction
-STALL_RCVBUF_BYTES = 4096        # the stalled viewer's receive buffer, so backpressure shows soon
 MIC_RING_S = 4.0                 # realtime/sources.py MicSource ring: a chunk later than this is lost
 SAMPLE_INTERVAL_S = 1.0          # RSS / ASR backlog sampling
 PROGRESS_INTERVAL_S = 60.0       # --progress snapshots
@@ -213,63 +212,6 @@ def _clean(obj):
     return obj
 
 
-def rss_now_mb() -> float:
-    """Current resident set size (not the peak) of this process."""
-    try:
-        with open("/proc/self/statm") as f:
-            pages = int(f.read().split()[1])
-        return pages * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
-    except OSError:
-        import resource
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def rss_peak_mb() -> float:
-    import resource
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def cpu_time_s() -> float:
-    t = os.times()
-    return t.user + t.system
-
-
-def process_start_monotonic_ns() -> int | None:
-    """When this process started, on CLOCK_MONOTONIC (from /proc/self/stat, 10 ms resolution)."""
-    try:
-        with open("/proc/self/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        start_ticks = int(fields[19])          # field 22 of stat(5), counting after "(comm)"
-        since_boot_s = time.clock_gettime(time.CLOCK_BOOTTIME)
-        age_s = since_boot_s - start_ticks / os.sysconf("SC_CLK_TCK")
-        return time.monotonic_ns() - int(age_s * 1e9)
-    except (OSError, ValueError, IndexError, AttributeError):
-        return None
-
-
-def machine_info() -> dict:
-    cpu = platform.processor() or ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        load = [round(v, 2) for v in os.getloadavg()]
-    except OSError:
-        load = None
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    import torch
-    return {"nproc": usable, "cpu_count": os.cpu_count(), "cpu_model": cpu, "loadavg_at_start": load,
-            "python": platform.python_version(), "torch": torch.__version__,
-            "torch_threads": torch.get_num_threads()}
-
-
 def _command() -> str:
     """The command line that ran this bench (or the caller's, when called in-process)."""
     argv = [Path(sys.argv[0]).name if sys.argv else "bodyformer"] + sys.argv[1:]
@@ -411,180 +353,7 @@ class _SetupTimer:
             setattr(mod, attr, inner)
 
 
-# ---------------------------------------------------------------- viewers (separate process)
-
-def _pose_fields(text: str) -> tuple[int, int] | None:
-    """(frame, pts_ns) of a pose message without parsing all of it (the key order is fixed)."""
-    if not text.startswith('{"type":"pose"'):
-        return None
-    try:
-        i = text.index('"frame":') + 8
-        frame = int(text[i:text.index(",", i)])
-        j = text.index('"pts_ns":', i) + 9
-        pts_ns = int(text[j:text.index(",", j)])
-    except ValueError:
-        msg = json.loads(text)
-        return int(msg["frame"]), int(msg["pts_ns"])
-    return frame, pts_ns
-
-
-def _viewer_process(conn, n_clients: int, n_stalled: int, vmc_port: int | None, max_s: float) -> None:
-    """Child process: waits for the server's port on `conn`, runs the viewers and a VMC receiver,
-    sends back per-client arrays when the server closes (or max_s passes)."""
-    import asyncio
-
-    vmc = {"datagrams": 0, "bytes": 0, "max_bytes": 0}
-    stop = threading.Event()
-    if vmc_port:
-        usock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        usock.bind(("127.0.0.1", vmc_port))
-        usock.settimeout(0.2)
-
-        def vmc_loop():
-            while not stop.is_set():
-                try:
-                    data = usock.recv(65536)
-                except socket.timeout:
-                    continue
-                except OSError:
-                    return
-                vmc["datagrams"] += 1
-                vmc["bytes"] += len(data)
-                vmc["max_bytes"] = max(vmc["max_bytes"], len(data))
-
-        threading.Thread(target=vmc_loop, daemon=True).start()
-    conn.send({"vmc_bound": True})
-    msg = conn.recv()
-    if msg.get("stop"):
-        return
-    port = int(msg["port"])
-
-    async def healthy(i: int, out: dict, ready: asyncio.Event):
-        from websockets.asyncio.client import connect
-        from websockets.exceptions import ConnectionClosed
-
-        frames, lat_ns, arr_ns = [], [], []
-        out[i] = {"frames": frames, "latency_ns": lat_ns, "arrival_ns": arr_ns, "closed_ns": None,
-                  "error": None}
-        try:
-            async with connect(f"ws://127.0.0.1:{port}/", compression=None, max_size=2 ** 22,
-                               open_timeout=CLIENT_CONNECT_TIMEOUT_S, ping_interval=None) as ws:
-                ready.set()
-                async for text in ws:
-                    now = time.monotonic_ns()
-                    got = _pose_fields(text) if isinstance(text, str) else None
-                    if got is not None:
-                        frames.append(got[0])
-                        lat_ns.append(now - got[1])
-                        arr_ns.append(now)
-        except ConnectionClosed:
-            pass
-        except Exception as exc:  # noqa: BLE001 - reported, the bench goes on
-            out[i]["error"] = f"{type(exc).__name__}: {exc}"
-            ready.set()
-        out[i]["closed_ns"] = time.monotonic_ns()
-
-    def stalled_connect() -> tuple[socket.socket, dict]:
-        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, STALL_RCVBUF_BYTES)
-        s.settimeout(CLIENT_CONNECT_TIMEOUT_S)
-        s.connect(("127.0.0.1", port))
-        key = base64.b64encode(os.urandom(16)).decode()     # RFC 6455: 16 random bytes, base64
-        s.sendall((f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\n"
-                   f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
-                   ).encode())
-        head = b""
-        while b"\r\n\r\n" not in head:          # read the handshake answer only, then never again
-            b = s.recv(1)
-            if not b:
-                break
-            head += b
-        ok = head.startswith(b"HTTP/1.1 101")
-        return s, {"local_port": s.getsockname()[1], "handshake_ok": ok,
-                   "handshake_ns": time.monotonic_ns(), "closed_ns": None}
-
-    def tcp_state(s: socket.socket) -> int:
-        return s.getsockopt(socket.IPPROTO_TCP, socket.TCP_INFO, 8)[0]    # 1 = ESTABLISHED
-
-    async def main():
-        out: dict = {}
-        readies = [asyncio.Event() for _ in range(n_clients)]
-        tasks = [asyncio.create_task(healthy(i, out, readies[i])) for i in range(n_clients)]
-        await asyncio.wait_for(asyncio.gather(*(r.wait() for r in readies)), CLIENT_CONNECT_TIMEOUT_S)
-        stalled = [stalled_connect() for _ in range(n_stalled)]
-        conn.send({"connected": n_clients, "stalled": [info for _, info in stalled]})
-        deadline = time.monotonic() + max_s
-        while time.monotonic() < deadline and not all(t.done() for t in tasks):
-            for s, info in stalled:
-                if info["closed_ns"] is None and tcp_state(s) != 1:
-                    info["closed_ns"] = time.monotonic_ns()
-            if conn.poll():
-                if conn.recv().get("stop"):
-                    break
-            await asyncio.sleep(0.05)
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-        for s, _ in stalled:
-            s.close()
-        return out, [info for _, info in stalled]
-
-    try:
-        clients, stalled = asyncio.run(main())
-        stop.set()
-        conn.send({"clients": [clients[i] for i in sorted(clients)], "stalled": stalled, "vmc": vmc,
-                   "cpu_s": cpu_time_s()})
-    except Exception as exc:  # noqa: BLE001 - the parent reports it
-        conn.send({"error": f"{type(exc).__name__}: {exc}"})
-
-
-class Viewers:
-    """The viewer process from the parent's side."""
-
-    def __init__(self, n_clients: int, n_stalled: int, vmc_port: int | None, max_s: float):
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")
-        self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_viewer_process, args=(child, n_clients, n_stalled, vmc_port, max_s),
-                                name="bench-viewers", daemon=True)
-        self.proc.start()
-        self.n_clients = n_clients
-        self.connected: dict | None = None
-
-    def _recv(self, timeout_s: float) -> dict:
-        if not self.conn.poll(timeout_s):
-            raise UserError("the bench's viewer process did not answer in time")
-        msg = self.conn.recv()
-        if "error" in msg:
-            raise UserError(f"the bench's viewer process failed: {msg['error']}")
-        return msg
-
-    def wait_bound(self) -> None:
-        self._recv(60.0)
-
-    def connect(self, port: int) -> dict:
-        self.conn.send({"port": port})
-        self.connected = self._recv(CLIENT_CONNECT_TIMEOUT_S + 10)
-        return self.connected
-
-    def results(self, timeout_s: float = 30.0) -> dict:
-        try:
-            return self._recv(timeout_s)
-        finally:
-            self.close()
-
-    def close(self) -> None:
-        if self.proc.is_alive():
-            try:
-                self.conn.send({"stop": True})
-            except OSError:
-                pass
-            self.proc.join(5)
-        if self.proc.is_alive():
-            self.proc.terminate()
-            self.proc.join(2)
-
+# ---------------------------------------------------------------- what the viewers got (realtime/bench_viewers.py runs them)
 
 def delivery_report(sent_frames: list[int], client: dict) -> dict:
     """One viewer's delivery against the frames the server sent while it was connected (pure)."""

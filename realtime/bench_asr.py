@@ -347,7 +347,7 @@ def live_semantics(ckpt, semantics, data: Path, split: str, clips: list[str], wo
 def bench_asr(data: Path = DEFAULT_DATA, split: str = "test", backends=("pocketsphinx", "whisper"),
               vosk_model=None, whisper_model=None, whisper_interval_s=None, conditions=CONDITIONS,
               max_clips=None, checkpoint=None, semantics: bool = True) -> dict:
-    import platform
+    from bodyformer.realtime.process_stats import machine_info
 
     data = Path(data)
     clips = split_clips(data, split, max_clips)
@@ -359,7 +359,7 @@ def bench_asr(data: Path = DEFAULT_DATA, split: str = "test", backends=("pockets
     audio_s = sum(len(_audio(data, c)) for c in clips) / SAMPLE_RATE_HZ
     result = {"bench": "asr", "data": str(data), "split": split, "clips": len(clips),
               "audio_s_per_condition": round(audio_s, 1), "conditions": list(conditions),
-              "machine": {"cpus": __import__("os").cpu_count(), "python": platform.python_version()},
+              "machine": machine_info(),
               "pacing": "virtual real-time timeline; emitted = chunk start + process CPU time",
               "lag_definition": "emitted_ns - reference word end, over hypothesis words equal to the aligned "
                                 "reference word",

@@ -110,11 +110,12 @@ def test_delivery_report_counts():
 
 
 def test_pose_fields_parses_the_wire_format():
+    from bodyformer.realtime.bench_viewers import pose_fields
     from bodyformer.realtime.outputs.ws import encode_message, make_pose_message
 
     text = encode_message(make_pose_message(7, 123456789, 123999999, "SS", [0, 1, 0], [[0, 0, 0, 1]]))
-    assert bench._pose_fields(text) == (7, 123456789)
-    assert bench._pose_fields('{"type":"stats"}') is None
+    assert pose_fields(text) == (7, 123456789)
+    assert pose_fields('{"type":"stats"}') is None
 
 
 def test_rss_after_warmup_and_stats():
