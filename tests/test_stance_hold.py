@@ -1,7 +1,9 @@
 """The stance hold (model/stance_hold.py): hips and legs follow the model slowly, nothing else changes."""
 import numpy as np
 
-from bodyformer.model.stance_hold import FOLLOW, StanceHold, hold_stance, stance_dims
+import pytest
+
+from bodyformer.model.stance_hold import FOLLOW, KEEP, StanceHold, hold_stance, stance_dims
 
 
 def test_stance_dims_are_the_hips_and_leg_blocks():
@@ -16,8 +18,8 @@ def test_the_sans_io_hold_equals_the_whole_sequence_function_and_calms_only_its_
     rng = np.random.default_rng(3)
     poses = rng.normal(size=(400, 27)).astype(np.float32)
     dims = np.arange(3, 9)
-    held = hold_stance(poses, dims)
-    hold = StanceHold(dims)
+    held = hold_stance(poses, dims, keep=1.0)
+    hold = StanceHold(dims, keep=1.0)
     pushed = np.stack([hold.push(p) for p in poses])
     np.testing.assert_array_equal(pushed, held)
     others = np.setdiff1d(np.arange(27), dims)
@@ -26,6 +28,25 @@ def test_the_sans_io_hold_equals_the_whole_sequence_function_and_calms_only_its_
     # white noise of std 1 through the moving average keeps about sqrt(f / (2 - f)) of its spread
     spread = held[100:, dims].std()
     assert spread < 2 * np.sqrt(FOLLOW / (2 - FOLLOW)) and spread > 0.02
+
+
+def test_the_stance_sent_lies_keep_of_the_way_from_the_mean_to_the_models():
+    """In the normalised space the training mean is 0: KEEP scales the moving average of the stance
+    dims (the first frame too) and nothing else; 0 is the mean stance on every frame."""
+    rng = np.random.default_rng(5)
+    poses = (2.0 + rng.normal(size=(200, 27))).astype(np.float32)     # a stance far from the mean
+    dims = np.arange(9, 21)
+    others = np.setdiff1d(np.arange(27), dims)
+    whole = hold_stance(poses, dims, keep=1.0)
+    assert 0.0 < KEEP < 1.0
+    for keep in (0.0, KEEP, 1.0):
+        held = hold_stance(poses, dims, keep=keep)
+        np.testing.assert_allclose(held[:, dims], keep * whole[:, dims], rtol=1e-6)
+        np.testing.assert_array_equal(held[:, others], poses[:, others])
+    assert np.abs(hold_stance(poses, dims)[:, dims]).mean() < 0.6 * np.abs(whole[:, dims]).mean()
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError):
+            StanceHold(dims, keep=bad)
 
 
 def test_the_frame_pipeline_holds_the_stance_of_the_generated_poses(tiny_checkpoint):
