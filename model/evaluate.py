@@ -648,6 +648,7 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
     from tqdm import tqdm
 
     from bodyformer.model import metrics as M
+    from bodyformer.model import stance_hold
     from bodyformer.model.data.layouts import list_clips
     from bodyformer.model.pipeline import PoseDecoder
 
@@ -749,6 +750,7 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
         "data": str(dataset), "split": split, "tts": tts, "clips": [c.name for c in clips],
         "audio_s": float(sum(len(c.audio) for c in clips) / 16000), "frames": int(sum(c.frames for c in clips)),
         "seeds": list(range(seeds)), "variety": variety, "lookahead_ms": lookahead_ms,
+        "stance_keep": stance_hold.KEEP,          # the streaming rows' stance (model/stance_hold.py)
         "condition": condition, "condition_seed": condition_seed, "mode_accuracy": mode_accuracy(clips),
         "keyword_spotter": keyword_spotter_rate(ckpt, clips),
         "checkpoint": str(ckpt.path) if ckpt.path else None,

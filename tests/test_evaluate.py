@@ -17,7 +17,8 @@ STEPS = "150"
 SYSTEM_FIELDS = {"kind", "description", "lookahead_ms", "predict_words", "seeds", "fgd", "fgd_pooled", "fgd_upper", "maje_cm",
                  "velocity", "speed_ratio", "diversity_cm", "diversity_upper_cm", "beat_alignment", "beats", "semantics_rate",
                  "semantics_events", "semantics_interval95", "semantics_per_class"}
-TOP_FIELDS = {"command", "data", "split", "clips", "audio_s", "frames", "seeds", "variety", "lookahead_ms", "checkpoint",
+TOP_FIELDS = {"command", "data", "split", "clips", "audio_s", "frames", "seeds", "variety", "lookahead_ms",
+              "stance_keep", "checkpoint",
               "offline_checkpoint", "extractor", "semantics", "ground_truth_velocity", "systems", "wall_s"}
 
 
