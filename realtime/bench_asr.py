@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-import resource
 import sys
 import time
 from pathlib import Path
@@ -36,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.realtime.process_stats import machine_info, rss_peak_mb
 
 SAMPLE_RATE_HZ = 16000
 CHUNK_SAMPLES = 800               # 50 ms, one model frame
@@ -264,7 +264,7 @@ def run_backend(name: str, data: str, clips: list[str], conditions: list[str], v
             "flush_errors": len(flush_errors), "words": words_out}
         if flush_errors:
             out["conditions"][cond]["flush_error"] = flush_errors[0]
-    out["rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    out["rss_mb"] = round(rss_peak_mb(), 1)
     for attr in ("calls", "audio_decoded_s"):
         if hasattr(backend, attr):
             out[attr] = round(float(getattr(backend, attr)), 1)
@@ -347,8 +347,6 @@ def live_semantics(ckpt, semantics, data: Path, split: str, clips: list[str], wo
 def bench_asr(data: Path = DEFAULT_DATA, split: str = "test", backends=("pocketsphinx", "whisper"),
               vosk_model=None, whisper_model=None, whisper_interval_s=None, conditions=CONDITIONS,
               max_clips=None, checkpoint=None, semantics: bool = True) -> dict:
-    from bodyformer.realtime.process_stats import machine_info
-
     data = Path(data)
     clips = split_clips(data, split, max_clips)
     backends = list(backends)
