@@ -192,6 +192,8 @@ def simulate(backend, clock: SimClock, audio: np.ndarray, start_ns: int, busy_un
 # ---------------------------------------------------------------- data
 
 def split_clips(data: Path, split: str = "test", max_clips: int | None = None) -> list[str]:
+    if max_clips is not None and max_clips < 1:
+        raise UserError("--clips must be at least 1")
     manifest = data / "manifest.json"
     if not manifest.is_file():
         raise UserError(f"{data} has no manifest.json; build the corpus with `bodyformer corpus build` "

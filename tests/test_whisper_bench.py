@@ -59,3 +59,22 @@ def test_simulated_emission_is_after_the_audio_arrived_and_includes_compute():
     for e in events:
         assert e.emitted_ns > e.end_ns  # a chunk is processed only once it has all arrived
     assert cpu_ns > 0 and busy_ns >= 10**12 + 4 * 10**9
+
+
+def test_clips_cuts_the_split_and_a_count_below_one_is_a_user_error(tmp_path, capsys):
+    import json
+
+    from bodyformer.realtime.bench_asr import split_clips
+    from bodyformer.realtime.cli import main
+
+    clips = [{"name": f"c{i}", "split": "test" if i % 2 else "train"} for i in range(6)]
+    (tmp_path / "manifest.json").write_text(json.dumps({"clips": clips}))
+    assert split_clips(tmp_path, "test") == ["c1", "c3", "c5"]
+    assert split_clips(tmp_path, "test", 2) == ["c1", "c3"]
+    for bad in (0, -1):
+        with pytest.raises(UserError, match="--clips must be at least 1"):
+            split_clips(tmp_path, "test", bad)
+    # the command says so in one line and exits 2 (it once ran every clip for --clips 0)
+    assert main(["bench", "asr", "--data", str(tmp_path), "--clips", "0", "--no-semantics"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines() == [err] and "--clips must be at least 1" in err
