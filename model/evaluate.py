@@ -14,6 +14,11 @@ Systems (each scored on every clip of the split):
     unmatched                    another clip's motion paired with this clip's speech (paper §4.1);
                                  the next clip of the split, looped or cut to this clip's length
     mean_pose                    the training mean pose vector (checkpoint stats), held constant
+    truth_at_mean_stance         the clip's own motion with its stance (the hips' rotation and the legs)
+                                 replaced by the training mean's: every gesture right, the stance one no
+                                 speech can tell (the corpus draws it per clip): what perfect gestures
+                                 score on the per-clip FGD when the stance is unknown (docs/RESULTS.md,
+                                 "What no live system can beat")
     streaming_<L>ms              the live frame pipeline (pipeline.FramePipeline) at the default
                                  lookahead L (--lookahead-ms) and at 1 s, with next-word prediction
     streaming_<L>ms_no_prediction  the same without predicted next words (words only once recognised)
@@ -81,7 +86,7 @@ from bodyformer.model.variety import DEFAULT_VARIETY, add_variety_argument, chec
 FPS = 20
 ONE_SECOND_FRAMES = 20
 EXTRACTOR_FILE = "fgd-extractor.pt"
-BASELINES = ("ground_truth", "unmatched", "mean_pose")
+BASELINES = ("ground_truth", "unmatched", "mean_pose", "truth_at_mean_stance")
 
 
 def add_arguments(parser) -> None:
@@ -158,6 +163,14 @@ def fit_length(poses: np.ndarray, n_frames: int, loop: bool) -> np.ndarray:
         reps = -(-n_frames // len(poses))
         return np.concatenate([poses] * reps)[:n_frames]
     return np.concatenate([poses, np.repeat(poses[-1:], n_frames - len(poses), axis=0)])
+
+
+def truth_at_mean_stance(gt_pose: np.ndarray, pose_mean: np.ndarray, stance_dims: np.ndarray) -> np.ndarray:
+    """(T, D) raw poses: the ground truth with its stance values (`stance_dims`, model/stance_hold.py)
+    set to the training mean pose's, the stance the streaming rows lean towards (stance_hold.KEEP)."""
+    out = np.array(gt_pose, np.float32, copy=True)
+    out[:, stance_dims] = np.asarray(pose_mean, np.float32)[stance_dims]
+    return out
 
 
 def load_eval_clip(files, skeleton: dict, condition: str = "clean", condition_seed: int = 0) -> EvalClip:
@@ -650,7 +663,7 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
     from bodyformer.model import metrics as M
     from bodyformer.model import stance_hold
     from bodyformer.model.data.layouts import list_clips
-    from bodyformer.model.pipeline import PoseDecoder
+    from bodyformer.model.pipeline import PoseDecoder, checkpoint_stance_dims
 
     t0 = time.monotonic()
     dataset = Path(dataset)
@@ -692,6 +705,7 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
                                         file=sys.stderr, leave=False))]
     others = _unmatched_sources(dataset, files, skeleton)
     pose_mean = np.asarray(ckpt.stats["pose_mean"], np.float32)
+    stance = checkpoint_stance_dims(ckpt)       # none without a humanoid mapping: no truth_at_mean_stance
     n_gen = len(systems) + (1 if offline_ckpt is not None else 0)
     bar = tqdm(total=len(clips) * n_gen * seeds, desc="eval: generate", unit="run", disable=not progress,
                file=sys.stderr)
@@ -699,6 +713,8 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
         clip.motions["ground_truth"] = [clip.gt_pose]
         clip.motions["unmatched"] = [fit_length(others[i], clip.frames, loop=True)]
         clip.motions["mean_pose"] = [np.tile(pose_mean, (clip.frames, 1))]
+        if len(stance):
+            clip.motions["truth_at_mean_stance"] = [truth_at_mean_stance(clip.gt_pose, pose_mean, stance)]
     jobs = max(1, min(int(jobs), len(clips)))
     if jobs > 1 and ckpt.path is not None and (offline_ckpt is None or offline_ckpt.path is not None):
         generated = _generate_in_workers(ckpt, offline_ckpt, clips, systems, seeds, jobs, bar, variety)
@@ -720,6 +736,8 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
     described = {"ground_truth": "ground-truth motion (BVH through the checkpoint's FK)",
                  "unmatched": "another clip's motion on this clip's speech (paper §4.1)",
                  "mean_pose": "the training mean pose, held"}
+    if len(stance):
+        described["truth_at_mean_stance"] = "ground-truth motion at the training mean stance (hips' rotation, legs)"
     described.update({s.name: s.describe() for s in systems})
     if offline_ckpt is not None:
         described["offline"] = "offline (paper) model: whole-clip bidirectional masks, every word on its frames"
@@ -743,7 +761,7 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
                          "lookahead_ms": spec.lookahead_frames * 50 if spec else None,
                          "predict_words": spec.predict_words if spec else None,
                          "seeds": seeds if name not in BASELINES else 1, **scores}
-    for name in BASELINES:
+    for name in (b for b in BASELINES if b in results):
         results[name]["diversity_cm"] = results[name]["diversity_upper_cm"] = None
     fgd_against_baselines(results, per_clip)
     return {

@@ -58,6 +58,27 @@ def test_ground_truth_scores_zero_and_baselines_do_not(result):
     assert s["mean_pose"]["beat_alignment"] == 0.0                  # a still body has no kinematic beats
 
 
+def test_the_truth_at_the_mean_stance_differs_from_it_only_in_stance(result):
+    # the ground truth's own upper body in the hips' frame, so nothing there to tell apart; the
+    # stance (hips' rotation, legs) is the training mean's, which no clip of the tiny set holds
+    s = result["systems"]
+    mine = s["truth_at_mean_stance"]
+    assert mine["kind"] == "baseline" and mine["diversity_cm"] is None
+    assert mine["fgd_upper"] < 1e-3
+    assert mine["maje_cm"] > 0 and mine["fgd"] > 1e-3
+
+
+def test_truth_at_mean_stance_replaces_the_stance_values_only():
+    gt = np.arange(24, dtype=np.float32).reshape(3, 8)
+    mean = -np.ones(8, np.float32)
+    dims = np.array([3, 4, 7])
+    out = ev.truth_at_mean_stance(gt, mean, dims)
+    assert (out[:, dims] == -1).all()
+    keep = [i for i in range(8) if i not in dims]
+    np.testing.assert_array_equal(out[:, keep], gt[:, keep])
+    assert gt[0, 3] == 3                                              # the input is left as it was
+
+
 def test_table1_velocity_follows_the_speaking_modes(result):
     # the tiny dataset's arms swing only while its "voice" is on: SS and LS must be faster than NS
     gt = result["ground_truth_velocity"]
@@ -70,7 +91,7 @@ def test_table1_velocity_follows_the_speaking_modes(result):
 
 def test_every_system_and_field_is_there(result):
     assert TOP_FIELDS - {"command"} <= set(result)
-    assert set(result["systems"]) == {"ground_truth", "unmatched", "mean_pose", "streaming_50ms",
+    assert set(result["systems"]) == {"ground_truth", "unmatched", "mean_pose", "truth_at_mean_stance", "streaming_50ms",
                                       "streaming_50ms_no_prediction", "streaming_1000ms",
                                       "streaming_1000ms_no_prediction"}
     for name, r in result["systems"].items():
