@@ -10,7 +10,7 @@ TORCH := torch==2.13.0
 STAMP := $(VENV)/.installed
 WEB_STAMP := clients/web/node_modules/.installed
 
-.PHONY: demo test install web clean model
+.PHONY: demo test install web clean model offline-model
 
 install: $(STAMP) $(if $(wildcard clients/web/package.json),$(WEB_STAMP))
 
@@ -36,6 +36,10 @@ test: install
 # Rebuild the bundled checkpoint from the mocap (long: corpus, features, training).
 model: install
 	bash model/assets/train_bundled.sh
+
+# The offline (paper) model beside it, for `bodyformer eval --offline-checkpoint` (needs `make model`'s cache).
+offline-model: install
+	bash model/assets/train_offline.sh
 
 clean:
 	rm -rf $(VENV) clients/web/node_modules
