@@ -163,7 +163,7 @@ def run(args) -> int:
     mask = args.mask or ckpt.config.mask
     if mask == "offline" and ckpt.config.mask != "offline":
         raise UserError("this checkpoint was trained with the streaming mask; use --streaming, or "
-                        "--checkpoint an offline-trained model")
+                        "--checkpoint an offline-trained model (`make offline-model` writes runs/offline/model.pt)")
     if mask == "offline":
         poses, modes, vad = synth_offline(ckpt, audio, words, args.seed, not args.no_words, variety)
     else:

@@ -48,3 +48,12 @@ def test_synth_errors_are_one_sentence(tiny_checkpoint, tmp_path):
         r = synth(*args)
         assert r.returncode == 2, (args, r.stderr)
         assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_synth_offline_with_a_streaming_checkpoint_says_how_to_get_an_offline_one(tiny_dataset, tiny_checkpoint,
+                                                                                   tmp_path):
+    r = synth(tiny_dataset / "wav" / "clip01.wav", "--offline", "--checkpoint", tiny_checkpoint,
+              "-o", tmp_path / "o.bvh")
+    assert r.returncode == 2, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "make offline-model" in r.stderr, r.stderr
+    assert not (tmp_path / "o.bvh").exists()
