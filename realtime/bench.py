@@ -375,7 +375,7 @@ def delivery_report(sent_frames: list[int], client: dict) -> dict:
 # ---------------------------------------------------------------- the live benches
 
 def _engine_options(args, seconds: float):
-    from bodyformer.realtime.engine import DEFAULT_DELAY_MS, LiveOptions
+    from bodyformer.realtime.engine import LiveOptions
 
     if seconds <= 0:
         raise UserError("--seconds (or --minutes) must be positive")
@@ -384,7 +384,7 @@ def _engine_options(args, seconds: float):
         raise UserError(f"input {path} does not exist; give a WAV file")
     return LiveOptions(input=str(path), loop=True, duration_s=float(seconds), checkpoint=args.checkpoint,
                        lookahead_ms=args.lookahead_ms,
-                       delay_ms=DEFAULT_DELAY_MS if args.delay_ms is None else args.delay_ms,
+                       delay_ms=args.delay_ms,     # None: the live default for the lookahead
                        fps=args.fps, asr=args.asr, quiet=True, threads=1,
                        wait_for_asr=False)   # start-up measured as a microphone starts: poses first
 

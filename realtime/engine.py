@@ -34,7 +34,17 @@ from bodyformer.model.variety import DEFAULT_VARIETY, check_variety
 from bodyformer.realtime.histogram import Histogram
 
 FRAME_NS = 50_000_000
-DEFAULT_DELAY_MS = 150
+FRAME_MS = 50
+DELAY_OVER_LOOKAHEAD_MS = 100   # the default delay: the lookahead + one frame of audio + compute and jitter
+
+
+def default_delay_ms(lookahead_ms: int) -> int:
+    """The capture-to-send delay when --delay-ms is not given: it follows the lookahead, since pose k
+    needs the audio through frame k + lookahead (150 ms at the default 50 ms lookahead)."""
+    return int(lookahead_ms) + DELAY_OVER_LOOKAHEAD_MS
+
+
+DEFAULT_DELAY_MS = default_delay_ms(50)
 STATS_INTERVAL_NS = 1_000_000_000
 LATENCY_WINDOW = 400
 KEPT_WORDS = 1000      # recognised words kept for inspection; counts and lags cover every word
@@ -53,7 +63,7 @@ class LiveOptions:
     vosk_model: str | None = None
     checkpoint: str | None = None
     lookahead_ms: int = 50
-    delay_ms: int = DEFAULT_DELAY_MS
+    delay_ms: int | None = None              # None: default_delay_ms(lookahead_ms)
     fps: int = 60                            # VMC output rate
     vmc: str | None = "127.0.0.1:39539"      # None: off
     vmc_bundle: bool = True
@@ -221,8 +231,15 @@ class Engine:
             raise UserError("--lookahead-ms must be a multiple of 50 (one 20 fps frame)")
         if opts.fps not in (20, 30, 60):
             raise UserError("--fps must be 20, 30 or 60")
+        if opts.delay_ms is None:
+            opts.delay_ms = default_delay_ms(opts.lookahead_ms)
         if opts.delay_ms < 0:
             raise UserError(f"--delay-ms must be 0 or more (the wait from capture to send), got {opts.delay_ms}")
+        if opts.delay_ms < opts.lookahead_ms + FRAME_MS:
+            raise UserError(f"--delay-ms {opts.delay_ms} is shorter than the lookahead ({opts.lookahead_ms} ms) "
+                            f"plus one frame, so every pose would come too late; give at least "
+                            f"{opts.lookahead_ms + FRAME_MS}, or leave --delay-ms out (it then follows the "
+                            f"lookahead: {default_delay_ms(opts.lookahead_ms)} ms)")
         if opts.duration_s is not None and opts.duration_s <= 0:
             raise UserError(f"--duration-s must be a positive number of seconds, got {opts.duration_s:g}")
         if opts.threads < 1:

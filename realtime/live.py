@@ -8,7 +8,8 @@ import sys
 
 from bodyformer.model.errors import UserError
 from bodyformer.model.variety import add_variety_argument
-from bodyformer.realtime.engine import DEFAULT_DELAY_MS, Engine, LiveOptions, format_summary, print_err
+from bodyformer.realtime.engine import (DEFAULT_DELAY_MS, DELAY_OVER_LOOKAHEAD_MS, Engine, LiveOptions,
+                                        format_summary, print_err)
 
 
 def add_arguments(parser) -> None:
@@ -39,9 +40,10 @@ def add_arguments(parser) -> None:
     add_variety_argument(model)
     model.add_argument("--threads", type=int, default=1, help="torch threads for the model (default 1)")
     out = parser.add_argument_group("outputs")
-    out.add_argument("--delay-ms", type=int, default=DEFAULT_DELAY_MS,
-                     help=f"fixed delay from capture to send (default {DEFAULT_DELAY_MS}; VMC at 30/60 fps "
-                          "adds one frame for interpolation)")
+    out.add_argument("--delay-ms", type=int, default=None,
+                     help=f"fixed delay from capture to send (default: the lookahead + {DELAY_OVER_LOOKAHEAD_MS}, "
+                          f"{DEFAULT_DELAY_MS} at the default lookahead; VMC at 30/60 fps adds one frame for "
+                          "interpolation)")
     out.add_argument("--fps", type=int, default=60, choices=(20, 30, 60), help="VMC output rate (default 60)")
     out.add_argument("--vmc", default="127.0.0.1:39539", help="VMC receiver HOST:PORT (default 127.0.0.1:39539)")
     out.add_argument("--no-vmc", action="store_true", help="do not send VMC")

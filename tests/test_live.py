@@ -1,5 +1,4 @@
 """`bodyformer live`: the whole live path, started for real, on a small trained checkpoint."""
-import asyncio
 import json
 import socket
 import subprocess
@@ -126,6 +125,7 @@ def test_live_realtime_streams_websocket_and_vmc(tiny_dataset, tiny_checkpoint, 
     (["--lookahead-ms", "75"], "lookahead"),
     (["--variety", "5"], "--variety"),
     (["--delay-ms", "-5"], "--delay-ms"),
+    (["--lookahead-ms", "100", "--delay-ms", "120"], "--delay-ms"),   # shorter than lookahead + a frame
     (["--duration-s", "0"], "--duration-s"),
 ])
 def test_live_bad_setups_end_in_one_sentence(tiny_checkpoint, tiny_dataset, tmp_path, extra, needle):
@@ -135,6 +135,16 @@ def test_live_bad_setups_end_in_one_sentence(tiny_checkpoint, tiny_dataset, tmp_
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
     assert "Traceback" not in r.stderr and len(lines) == 1 and needle in lines[0], r.stderr
+
+
+def test_the_default_delay_follows_the_lookahead(tiny_checkpoint, tiny_dataset, tmp_path):
+    from bodyformer.realtime.engine import DEFAULT_DELAY_MS, default_delay_ms
+
+    assert default_delay_ms(50) == DEFAULT_DELAY_MS == 150 and default_delay_ms(1000) == 1100
+    r = bf("live", "--input", tiny_dataset / "wav" / "clip00.wav", "--checkpoint", tiny_checkpoint,
+           "--no-ws", "--no-vmc", "--fast", "--asr", "none", "--lookahead-ms", "100", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "lookahead 100 ms, delay 200 ms" in r.stderr, r.stderr
 
 
 def test_live_port_in_use_and_truncated_wav(tiny_checkpoint, tiny_dataset, tmp_path):
