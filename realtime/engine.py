@@ -34,7 +34,7 @@ from bodyformer.model.variety import DEFAULT_VARIETY, check_variety
 from bodyformer.realtime.histogram import Histogram
 
 FRAME_NS = 50_000_000
-FRAME_MS = 50
+FRAME_MS = FRAME_NS // 1_000_000
 DELAY_OVER_LOOKAHEAD_MS = 100   # the default delay: the lookahead + one frame of audio + compute and jitter
 
 
