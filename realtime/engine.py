@@ -641,7 +641,7 @@ class Engine:
             self.ws.stop()
 
     def summary(self) -> dict:
-        import resource
+        from bodyformer.realtime.process_stats import rss_peak_mb
 
         ws = self.ws_stats.summary()
         out = {
@@ -651,7 +651,7 @@ class Engine:
             "e2e_latency_ms": ws["e2e_latency_ms"], "jitter_ms": ws["jitter_ms"], "underruns": ws["underruns"],
             "vmc": {"fps": self.opts.fps, **self.vmc_stats.summary()},
             "rtf_model": self.compute_s / self.audio_s if self.audio_s else float("nan"),
-            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "rss_mb": rss_peak_mb(),
             "first_pose_s": (self.first_pose_ns - self.started_ns) / 1e9 if self.first_pose_ns else None,
             "words": self.words_total,
         }

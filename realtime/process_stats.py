@@ -15,11 +15,11 @@ def rss_now_mb() -> float:
             pages = int(f.read().split()[1])
         return pages * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
     except OSError:
-        import resource
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        return rss_peak_mb()               # no /proc: the peak is the nearest number there is
 
 
 def rss_peak_mb() -> float:
+    """Peak resident set size of this process."""
     import resource
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
