@@ -214,7 +214,6 @@ class Engine:
         self._pending_log: deque = deque()  # log lines of ticks whose frame is not made yet
         self._word_queue: deque = deque()   # (WordEvent, features) from the ASR thread
         self.ws = self.vmc = self.recorder = self.log = self.asr = None
-        self.url = None
 
     # ---------------------------------------------------------------- set-up
     def setup(self) -> None:
@@ -290,7 +289,6 @@ class Engine:
                 "checkpoint": str(self.ckpt.path), "vmc_fps": opts.fps})
             self.ws = WsServer(host, port, hello=hello, allow_origins=opts.allow_origin, token=opts.token)
             self.ws.start()
-            self.url = self.ws.url
         if opts.record:
             from bodyformer.realtime.outputs.record import BvhRecorder
             from bodyformer.model.motion.skeleton import bvh_header

@@ -130,8 +130,8 @@ def run_engine(opts: LiveOptions, summary_json=None) -> dict:
                   f"reachable from other machines; every request needs the token {opts.token} "
                   f"(open http://THIS-MACHINE'S-ADDRESS:{engine.ws.port}/?token={opts.token})")
     if not opts.quiet:
-        if engine.url:
-            print_err(f"viewer: {engine.url}")
+        if engine.ws is not None:
+            print_err(engine.ws.describe_viewer())
         if engine.vmc is not None:
             print_err(f"VMC: sending to {opts.vmc} at {opts.fps} fps")
         src = "microphone" if opts.input == "mic" else opts.input

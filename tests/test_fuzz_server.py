@@ -128,6 +128,14 @@ client_messages = st.one_of(
 )
 
 
+# The server's keepalive pings draw their payload from the global `random` (websockets'
+# connection.py) on its own thread; when one falls inside a draw, hypothesis takes it for the
+# strategy's and warns. The strategies here use only hypothesis's own draws.
+server_pings_use_random = pytest.mark.filterwarnings(
+    "ignore:Do not use the `random` module inside strategies:hypothesis.errors.HypothesisDeprecationWarning")
+
+
+@server_pings_use_random
 def test_junk_from_websocket_clients_does_not_hurt_others(static_dir):
     import websockets.sync.client
     from websockets.exceptions import ConnectionClosed, InvalidHandshake
@@ -227,11 +235,7 @@ def _exchange(port: int, request: bytes, half_close: bool = False) -> bytes:
     return b"".join(chunks)
 
 
-# The server's keepalive pings draw their payload from the global `random` (websockets'
-# connection.py) on its own thread; when one falls inside a draw, hypothesis takes it for the
-# strategy's and warns. The strategies here use only hypothesis's own draws.
-@pytest.mark.filterwarnings("ignore:Do not use the `random` module inside strategies"
-                            ":hypothesis.errors.HypothesisDeprecationWarning")
+@server_pings_use_random
 def test_random_requests_get_a_status_and_serve_only_static_files(static_dir):
     allowed = {p.resolve(): p.read_bytes() for p in static_dir.rglob("*") if p.is_file() and not p.is_symlink()}
     with Streaming(static_dir, token=TOKEN) as s:

@@ -18,7 +18,7 @@ from bodyformer.realtime.outputs.replay import SYNTHETIC_SKELETON, synthetic_fra
 from bodyformer.realtime.outputs.ws import (STATIC_DIR, ClientQueue, WsServer, encode_message,
                                            host_allowed, make_hello_message, make_pose_message,
                                            make_stats_message, make_words_message, origin_allowed,
-                                           resolve_static_path)
+                                           resolve_static_path, viewer_problem, VIEWER_LIBRARIES)
 
 
 # ---------------------------------------------------------------- pure parts
@@ -98,6 +98,21 @@ def test_static_paths_stay_inside_the_viewer_folder(tmp_path):
                 "//etc/passwd", "/link.js", "/.secret.js", "/js\\..\\..\\outside.js", "js/main.js",
                 "/nothere.js", "/js", "/index.html%00.js", "/C:/x.js"):
         assert resolve_static_path(root, bad) is None, bad
+
+
+def test_viewer_problem_names_what_is_missing_and_how_to_get_it(tmp_path):
+    web = tmp_path / "web"
+    web.mkdir()
+    assert "checkout" in viewer_problem(web) and "index.html" in viewer_problem(web)  # a pip install
+    (web / "index.html").write_text("<html></html>")
+    assert "make web" in viewer_problem(web)          # a checkout before `npm ci`
+    for lib in VIEWER_LIBRARIES[:-1]:
+        (web / lib).parent.mkdir(parents=True, exist_ok=True)
+        (web / lib).write_text("//")
+    assert VIEWER_LIBRARIES[-1] in viewer_problem(web)
+    (web / VIEWER_LIBRARIES[-1]).parent.mkdir(parents=True, exist_ok=True)
+    (web / VIEWER_LIBRARIES[-1]).write_text("//")
+    assert viewer_problem(web) is None
 
 
 def test_client_queue_newest_pose_wins_and_keeps_other_messages():
@@ -289,6 +304,23 @@ def test_static_files_are_served_and_traversal_refused(server):
         response = get(bad)
         assert _status(response) == 404, bad
         assert b"websockets" not in response and b"root:" not in response
+
+
+def test_without_the_viewer_files_the_page_says_why_and_the_stream_still_works(tmp_path):
+    srv = WsServer("127.0.0.1", 0, hello=synthetic_hello(), static_dir=tmp_path)   # as after `pip install`
+    srv.start()
+    try:
+        assert srv.describe_viewer().startswith("viewer: not available: this install has no viewer page")
+        assert srv.describe_viewer().endswith(f"the pose stream is at ws://127.0.0.1:{srv.port}/")
+        page = _raw_http(srv.port, f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{srv.port}\r\n\r\n".encode())
+        assert _status(page) == 404 and b"The viewer is not available" in page and b"checkout" in page
+
+        async def hello():
+            async with connect(srv.stream_url) as ws:
+                return json.loads(await ws.recv())["type"]
+        assert asyncio.run(hello()) == "hello"
+    finally:
+        srv.stop()
 
 
 def test_oversized_client_message_closes_only_that_client(server):

@@ -241,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"replay: error: {exc}", flush=True)
         return 2
     replayer = PoseReplayer(server, frames, fps=float(hello.get("fps", FPS))).start()
-    print(f"viewer: {server.url}", flush=True)
+    print(server.describe_viewer(), flush=True)
     try:
         if args.seconds is None:
             while True:

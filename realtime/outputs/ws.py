@@ -74,8 +74,12 @@ MAX_CLIENT_MESSAGES_PER_S = 50
 SOCKET_SNDBUF_BYTES = 64 * 1024   # small kernel buffer, so backpressure shows within a few frames
 START_TIMEOUT_S = 10.0
 
-# The viewer's files: clients/web beside realtime/ in the repository.
+# The viewer's files: clients/web beside realtime/ in the repository. A `pip install` of the package
+# does not carry them (the page lives in the checkout, its libraries come from `make web`).
 STATIC_DIR = Path(__file__).resolve().parents[2] / "clients" / "web"
+VIEWER_PAGE = "index.html"
+VIEWER_LIBRARIES = ("node_modules/three/build/three.module.js",
+                    "node_modules/@pixiv/three-vrm/lib/three-vrm.module.js")
 STATIC_TYPES = {
     ".html": "text/html; charset=utf-8",
     ".js": "text/javascript; charset=utf-8",
@@ -281,6 +285,19 @@ def token_ok(given: str | None, token: str | None) -> bool:
     return hmac.compare_digest(given.encode("utf-8", "surrogateescape"), token.encode("utf-8"))
 
 
+def viewer_problem(static_dir: Path) -> str | None:
+    """Why the browser viewer cannot load from `static_dir`, in one sentence; None when it can."""
+    static_dir = Path(static_dir)
+    if not (static_dir / VIEWER_PAGE).is_file():
+        return (f"this install has no viewer page ({static_dir / VIEWER_PAGE} does not exist): the viewer "
+                "comes with a checkout of the repository (`make demo` there)")
+    missing = [lib for lib in VIEWER_LIBRARIES if not (static_dir / lib).is_file()]
+    if missing:
+        return (f"the viewer's three.js and three-vrm are not installed ({static_dir / missing[0]} does not "
+                "exist): run `make web` in the repository")
+    return None
+
+
 def resolve_static_path(static_dir: Path, url_path: str) -> Path | None:
     """The regular file below `static_dir` that a URL path names, or None if it may not be served."""
     path = urllib.parse.unquote(url_path.split("?", 1)[0].split("#", 1)[0])
@@ -360,6 +377,7 @@ class WsServer:
         if host not in ("", "0.0.0.0", "::") and not _is_ip_literal(host):
             self.allow_hosts.append(host.lower())
         self.static_dir = Path(static_dir)
+        self.viewer_problem = viewer_problem(self.static_dir)   # None when the viewer can load
         self.evict_after_s, self.ping_interval_s = float(evict_after_s), float(ping_interval_s)
         self._hello_text = encode_message(hello) if hello is not None else None
         self._clients: set[_Client] = set()
@@ -378,6 +396,17 @@ class WsServer:
         host = f"[{host}]" if ":" in host else host
         query = f"?token={urllib.parse.quote(self.token, safe='')}" if self.token else ""
         return f"http://{host}:{self.port}/{query}"
+
+    @property
+    def stream_url(self) -> str:
+        """The WebSocket address of the pose stream (what subscribers connect to)."""
+        return "ws://" + self.url[len("http://"):]
+
+    def describe_viewer(self) -> str:
+        """The line `live` and `replay` print: the viewer's URL, or why there is none."""
+        if self.viewer_problem is None:
+            return f"viewer: {self.url}"
+        return f"viewer: not available: {self.viewer_problem}; the pose stream is at {self.stream_url}"
 
     @property
     def client_count(self) -> int:
@@ -501,6 +530,8 @@ class WsServer:
         from websockets.datastructures import Headers
         from websockets.http11 import Response
 
+        if self.viewer_problem is not None and url_path.split("?", 1)[0] in ("/", "/" + VIEWER_PAGE):
+            return connection.respond(404, f"The viewer is not available: {self.viewer_problem}.\n")
         path = resolve_static_path(self.static_dir, url_path)
         if path is None:
             return connection.respond(404, "Not found.\n")
