@@ -289,15 +289,20 @@ class _TimedSource:
             yield chunk
 
 
-def instrument(engine, timer: StageTimer) -> None:
-    """Timers on the engine's own objects (after setup, before run); behaviour unchanged."""
-    pipe = engine.pipeline
+def instrument_pipeline(pipe, timer: StageTimer) -> None:
+    """Timers on the live pipeline's feature and model stages; behaviour unchanged."""
     timer.wrap(pipe.mel, "push", None, per_frame_features=True)
     timer.wrap(pipe.vad, "push", None, per_frame_features=True)
     timer.wrap(pipe.modes, "push", None, per_frame_features=True)
     timer.wrap(pipe.word_view, "feature", None, per_frame_features=True, end_of_frame=True)
     timer.wrap(pipe.generator.encoder, "step", "encoder")
     timer.wrap(pipe.generator.decoder, "step", "decoder_step")
+
+
+def instrument(engine, timer: StageTimer) -> None:
+    """Timers on the engine's own objects (after setup, before run); behaviour unchanged."""
+    pipe = engine.pipeline
+    instrument_pipeline(pipe, timer)
     if pipe.featurizer is not None:
         timer.wrap(pipe.featurizer, "add", "text_encoder")
     timer.wrap(engine.outputs, "decode", "decode_humanoid")
@@ -662,12 +667,7 @@ def bench_compute(checkpoint=None, frames: int = 400, input_wav=DEMO_WAV) -> dic
     warm = (window + 2) * (SAMPLE_RATE_HZ // MODEL_FPS)
     for s0 in range(0, warm, chunk):               # fill the caches: W frames
         pipe.push_audio(audio[s0:s0 + chunk])
-    timer.wrap(pipe.mel, "push", None, per_frame_features=True)
-    timer.wrap(pipe.vad, "push", None, per_frame_features=True)
-    timer.wrap(pipe.modes, "push", None, per_frame_features=True)
-    timer.wrap(pipe.word_view, "feature", None, per_frame_features=True, end_of_frame=True)
-    timer.wrap(pipe.generator.encoder, "step", "encoder")
-    timer.wrap(pipe.generator.decoder, "step", "decoder_step")
+    instrument_pipeline(pipe, timer)
     cache_frames = pipe.generator.decoder.self_caches[0][0].shape[2]
     t0 = time.perf_counter()
     poses = []

@@ -17,8 +17,6 @@ import pytest
 from pythonosc.osc_bundle_builder import OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 
-from bodyformer.realtime.outputs.replay import PoseReplayer, synthetic_hello
-from bodyformer.realtime.outputs.ws import WsServer
 
 CLIENTS = Path(__file__).resolve().parents[1] / "clients" / "python"
 sys.path.insert(0, str(CLIENTS))

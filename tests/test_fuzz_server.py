@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import threading
 import urllib.parse
 
@@ -21,6 +20,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from bodyformer.realtime.outputs.ws import WsServer, make_hello_message, make_pose_message
+from raw_http import exchange
 from test_fuzz_common import COUNTS, fuzz_settings, write_report
 
 TOKEN = "s3cret-token"
@@ -211,30 +211,6 @@ def requests(draw, port):
     return (line + "\r\n" + "\r\n".join(headers) + "\r\n\r\n").encode("utf-8", "surrogateescape"), auth
 
 
-def _exchange(port: int, request: bytes, half_close: bool = False) -> bytes:
-    """Send a raw request; the response up to the server's close (or the headers of a 101)."""
-    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
-        try:
-            sock.sendall(request)
-            if half_close:
-                sock.shutdown(socket.SHUT_WR)
-        except OSError:
-            pass
-        chunks = []
-        while True:
-            try:
-                data = sock.recv(65536)
-            except (socket.timeout, ConnectionResetError):
-                break
-            if not data:
-                break
-            chunks.append(data)
-            got = b"".join(chunks)
-            if got.startswith(b"HTTP/1.1 101 ") and b"\r\n\r\n" in got:
-                break                                    # an open WebSocket: enough seen
-    return b"".join(chunks)
-
-
 @server_pings_use_random
 def test_random_requests_get_a_status_and_serve_only_static_files(static_dir):
     allowed = {p.resolve(): p.read_bytes() for p in static_dir.rglob("*") if p.is_file() and not p.is_symlink()}
@@ -246,7 +222,7 @@ def test_random_requests_get_a_status_and_serve_only_static_files(static_dir):
         def run(data):
             request, auth = data.draw(requests(port))
             COUNTS["http_requests"] += 1
-            response = _exchange(port, request, half_close=data.draw(st.integers(0, 9)) == 0)
+            response = exchange(port, request, timeout_s=5.0, half_close=data.draw(st.integers(0, 9)) == 0)
             assert SECRET not in response
             if not response:
                 COUNTS["http_closed_without_answer"] += 1

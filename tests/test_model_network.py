@@ -3,7 +3,6 @@ ablations, the pre-training paths, and a training step of the published size."""
 import json
 import math
 
-import numpy as np
 import pytest
 import torch
 

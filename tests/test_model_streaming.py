@@ -6,7 +6,7 @@ import torch
 
 from bodyformer.model.bodyformer import BodyFormer, Frames
 from bodyformer.model.config import get_config
-from bodyformer.model.streaming import (StreamingEncoder, StreamingGenerator, band_mask,
+from bodyformer.model.streaming import (StreamingEncoder, StreamingGenerator,
                                         eta_draw_frames, eta_schedule, generate, sequence_masks)
 
 torch.set_num_threads(1)

@@ -1,5 +1,4 @@
 """BVH reading, writing, streaming and errors (model/motion/bvh.py) on real files."""
-import os
 import subprocess
 import sys
 from pathlib import Path

@@ -7,7 +7,6 @@ import math
 import socket
 import threading
 import time
-from pathlib import Path
 
 import pytest
 from websockets.asyncio.client import connect
@@ -19,6 +18,7 @@ from bodyformer.realtime.outputs.ws import (STATIC_DIR, ClientQueue, WsServer, e
                                            host_allowed, make_hello_message, make_pose_message,
                                            make_stats_message, make_words_message, origin_allowed,
                                            resolve_static_path, viewer_problem, VIEWER_LIBRARIES)
+from raw_http import exchange, status
 
 
 # ---------------------------------------------------------------- pure parts
@@ -170,25 +170,6 @@ def _uri(server: WsServer) -> str:
     return f"ws://127.0.0.1:{server.port}/"
 
 
-def _raw_http(port: int, request: bytes) -> bytes:
-    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
-        sock.sendall(request)
-        chunks = []
-        while True:
-            try:
-                data = sock.recv(65536)
-            except socket.timeout:
-                break
-            if not data:
-                break
-            chunks.append(data)
-    return b"".join(chunks)
-
-
-def _status(response: bytes) -> int:
-    return int(response.split(b" ", 2)[1])
-
-
 def test_hello_first_then_poses_and_late_joiner_gets_hello(server):
     async def run():
         async with connect(_uri(server)) as first:
@@ -282,27 +263,27 @@ def test_unexpected_host_header_is_refused(server):
     key = "Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n" \
           "Sec-WebSocket-Version: 13\r\n"
     for path, extra in (("/", key), ("/index.html", "")):
-        bad = _raw_http(server.port, f"GET {path} HTTP/1.1\r\nHost: attacker.example:{server.port}\r\n"
+        bad = exchange(server.port, f"GET {path} HTTP/1.1\r\nHost: attacker.example:{server.port}\r\n"
                                      f"{extra}\r\n".encode())
-        assert _status(bad) == 403
-        good = _raw_http(server.port, f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"
+        assert status(bad) == 403
+        good = exchange(server.port, f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"
                                       f"{extra}\r\n".encode())
-        assert _status(good) in (101, 200)
+        assert status(good) in (101, 200)
 
 
 def test_static_files_are_served_and_traversal_refused(server):
     def get(path):
-        return _raw_http(server.port, f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n\r\n".encode())
+        return exchange(server.port, f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n\r\n".encode())
 
     index = get("/")
-    assert _status(index) == 200 and b"text/html" in index and b"importmap" in index
+    assert status(index) == 200 and b"text/html" in index and b"importmap" in index
     if (STATIC_DIR / "node_modules" / "three").is_dir():
         three = get("/node_modules/three/build/three.module.js")
-        assert _status(three) == 200 and b"text/javascript" in three
+        assert status(three) == 200 and b"text/javascript" in three
     for bad in ("/../realtime/outputs/ws.py", "/%2e%2e/%2e%2e/pyproject.toml", "/../../etc/passwd",
                 "//etc/passwd", "/package-lock.json/..%2f..%2f..%2fpyproject.toml"):
         response = get(bad)
-        assert _status(response) == 404, bad
+        assert status(response) == 404, bad
         assert b"websockets" not in response and b"root:" not in response
 
 
@@ -312,8 +293,8 @@ def test_without_the_viewer_files_the_page_says_why_and_the_stream_still_works(t
     try:
         assert srv.describe_viewer().startswith("viewer: not available: this install has no viewer page")
         assert srv.describe_viewer().endswith(f"the pose stream is at ws://127.0.0.1:{srv.port}/")
-        page = _raw_http(srv.port, f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{srv.port}\r\n\r\n".encode())
-        assert _status(page) == 404 and b"The viewer is not available" in page and b"checkout" in page
+        page = exchange(srv.port, f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{srv.port}\r\n\r\n".encode())
+        assert status(page) == 404 and b"The viewer is not available" in page and b"checkout" in page
 
         async def hello():
             async with connect(srv.stream_url) as ws:

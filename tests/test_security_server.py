@@ -25,6 +25,7 @@ from pathlib import Path
 import pytest
 
 from bodyformer.realtime.outputs.ws import STATIC_DIR, WsServer
+from raw_http import exchange as raw_http, status
 
 BIN = Path(sys.executable).parent / "bodyformer"
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,29 +55,6 @@ def listening_addresses(port: int) -> set[str]:
                     words = [bytes.fromhex(addr[i:i + 8])[::-1] for i in range(0, 32, 8)]
                     out.add(socket.inet_ntop(socket.AF_INET6, b"".join(words)))
     return out
-
-
-def raw_http(port: int, request: bytes, timeout_s: float = 10.0) -> bytes:
-    with socket.create_connection(("127.0.0.1", port), timeout=timeout_s) as sock:
-        sock.sendall(request)
-        chunks = []
-        while True:
-            try:
-                data = sock.recv(65536)
-            except (socket.timeout, ConnectionResetError):
-                break
-            if not data:
-                break
-            chunks.append(data)
-            got = b"".join(chunks)
-            if got.startswith(b"HTTP/1.1 101 ") and b"\r\n\r\n" in got:
-                break
-    return b"".join(chunks)
-
-
-def status(response: bytes) -> int:
-    assert response.startswith(b"HTTP/1.1 "), response[:100]
-    return int(response.split(b" ", 2)[1])
 
 
 def get(port, path, *headers, host=None):

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bodyformer.realtime.outputs.replay import (SYNTHETIC_SKELETON, PoseReplayer, axis_angle_quat,
+from bodyformer.realtime.outputs.replay import (SYNTHETIC_SKELETON, axis_angle_quat,
                                                synthetic_hello, synthetic_pose)
 from bodyformer.realtime.outputs.ws import STATIC_DIR, WsServer, make_pose_message, make_stats_message
 

@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.corpus import texts
-from bodyformer.model.corpus.compose import FADE_OUT_S, PlacedUnit, compose, idle_layer, time_scale
+from bodyformer.model.corpus.compose import PlacedUnit, compose, idle_layer, time_scale
 from bodyformer.model.corpus.lexicon import Lexicon, load_lexicon
 from bodyformer.model.corpus.semantics import semantic_targets
 from bodyformer.model.corpus.mocap import (FPS, Skeleton, find_mocap_files, format_bvh, load_clip,

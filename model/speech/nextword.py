@@ -21,7 +21,6 @@ lexicon, model/speech/wordview.py ``word_track_predictor``).
 
 from __future__ import annotations
 
-import os
 import re
 from collections import OrderedDict
 from pathlib import Path
