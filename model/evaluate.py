@@ -19,6 +19,11 @@ Systems (each scored on every clip of the split):
                                  speech can tell (the corpus draws it per clip): what perfect gestures
                                  score on the per-clip FGD when the stance is unknown (docs/RESULTS.md,
                                  "What no live system can beat")
+    another_take                 when the dataset has them (DATASET/takes/NAME.K.bvh, `corpus build
+                                 --takes`): other takes of the clip's motion, the same speech with every
+                                 motion draw of the corpus's rule made again (gestures, beats, idle
+                                 motion, stance), each take scored as a seed: what a perfect model of
+                                 the corpus, sampling it, would score (docs/RESULTS.md, "Another take")
     streaming_<L>ms              the live frame pipeline (pipeline.FramePipeline) at the default
                                  lookahead L (--lookahead-ms) and at 1 s, with next-word prediction
     streaming_<L>ms_no_prediction  the same without predicted next words (words only once recognised)
@@ -49,15 +54,16 @@ Metrics (model/metrics.py; positions in metres at 20 fps):
                    hips in the hips' frame, with its own extractor (DATASET/fgd-extractor-upper.pt):
                    the corpus draws each clip's stance independently of its speech, and the stance is
                    most of the full-body per-clip number (docs/RESULTS.md, "Where the motion is off")
-    fgd_vs         (models) the mean per-clip FGD and FGDup over Unmatched's and mean pose's on the same
-                   clips ("fgd_upper/unmatched", ...): the ratio and its 95 % interval resampling clips
+    fgd_vs         (models) the mean per-clip FGD and FGDup over Unmatched's, mean pose's and (when
+                   there) another take's on the same clips ("fgd_upper/unmatched", ...): the ratio and its
+                   95 % interval resampling clips
     maje_cm        mean absolute joint error against ground truth, cm
     velocity       per mode NS/SS/LS (causal modes of the clip's audio): mean ± std of the summed joint
                    speed, m/s (paper Table 1, Decision 19), always shown beside ground truth's
     speed_ratio    mean summed joint speed while speaking (SS or LS) / while not speaking (NS), by the
                    causal speaking modes of the clip's clean audio: the mode rule joins the short gaps
                    between words into speech, so "silence" means a pause, not a stop consonant
-    diversity_cm   mean joint distance between motions of two seeds (models only)
+    diversity_cm   mean joint distance between motions of two seeds (models; another_take: two takes)
     diversity_upper_cm  the same on the upper body in the hips' frame (fgd_upper's view): how far
                    the seeds' gestures differ, without their stance and where they stand
     beat_alignment kinematic beats vs audio onsets (Li et al. 2021), mean over kinematic beats
@@ -86,7 +92,8 @@ from bodyformer.model.variety import DEFAULT_VARIETY, add_variety_argument, chec
 FPS = 20
 ONE_SECOND_FRAMES = 20
 EXTRACTOR_FILE = "fgd-extractor.pt"
-BASELINES = ("ground_truth", "unmatched", "mean_pose", "truth_at_mean_stance")
+BASELINES = ("ground_truth", "unmatched", "mean_pose", "truth_at_mean_stance", "another_take")
+TAKES_DIR = "takes"      # DATASET/takes/NAME.K.bvh: other takes of a clip's motion (corpus build --takes)
 
 
 def add_arguments(parser) -> None:
@@ -171,6 +178,16 @@ def truth_at_mean_stance(gt_pose: np.ndarray, pose_mean: np.ndarray, stance_dims
     out = np.array(gt_pose, np.float32, copy=True)
     out[:, stance_dims] = np.asarray(pose_mean, np.float32)[stance_dims]
     return out
+
+
+def other_takes(dataset: Path, name: str) -> list[Path]:
+    """The other takes of clip `name` in the dataset (takes/NAME.K.bvh), in take order; [] if none."""
+    found = []
+    for path in (Path(dataset) / TAKES_DIR).glob(f"{name}.*.bvh"):
+        k = path.name[len(name) + 1:-len(".bvh")]
+        if k.isdigit():
+            found.append((int(k), path))
+    return [path for _, path in sorted(found)]
 
 
 def load_eval_clip(files, skeleton: dict, condition: str = "clean", condition_seed: int = 0) -> EvalClip:
@@ -545,7 +562,7 @@ def score_system(name: str, clips: list[EvalClip], decoder, extractor, gt_cache:
 
 
 def fgd_against_baselines(results: dict, per_clip: dict) -> None:
-    """Each model system's mean per-clip FGD and FGDup over Unmatched's and mean pose's on the
+    """Each model system's mean per-clip FGD and FGDup over Unmatched's, mean pose's and another take's on the
     same clips, with a 95 % interval resampling the clips (`fgd_vs` in its results)."""
     from bodyformer.model.metrics import clip_bootstrap_interval
 
@@ -554,7 +571,7 @@ def fgd_against_baselines(results: dict, per_clip: dict) -> None:
             continue
         r["fgd_vs"] = {}
         for key in ("fgd", "fgd_upper"):
-            for base in ("unmatched", "mean_pose"):
+            for base in (b for b in ("unmatched", "mean_pose", "another_take") if b in per_clip):
                 mine, theirs = per_clip[name][key], per_clip[base][key]
                 if not mine or not theirs or None in mine or None in theirs or sum(theirs) <= 0:
                     continue
@@ -715,6 +732,10 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
         clip.motions["mean_pose"] = [np.tile(pose_mean, (clip.frames, 1))]
         if len(stance):
             clip.motions["truth_at_mean_stance"] = [truth_at_mean_stance(clip.gt_pose, pose_mean, stance)]
+    takes = [other_takes(dataset, clip.name) for clip in clips]
+    n_takes = min(len(t) for t in takes) if takes else 0
+    for clip, paths in zip(clips, takes if n_takes else []):      # only when every clip has its takes
+        clip.motions["another_take"] = [ground_truth_poses(p, skeleton, clip.frames) for p in paths[:n_takes]]
     jobs = max(1, min(int(jobs), len(clips)))
     if jobs > 1 and ckpt.path is not None and (offline_ckpt is None or offline_ckpt.path is not None):
         generated = _generate_in_workers(ckpt, offline_ckpt, clips, systems, seeds, jobs, bar, variety)
@@ -738,6 +759,9 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
                  "mean_pose": "the training mean pose, held"}
     if len(stance):
         described["truth_at_mean_stance"] = "ground-truth motion at the training mean stance (hips' rotation, legs)"
+    if n_takes:
+        described["another_take"] = (f"{n_takes} other takes of the motion: the same speech, every motion draw of "
+                                     "the corpus's rule made again (a perfect model of the corpus)")
     described.update({s.name: s.describe() for s in systems})
     if offline_ckpt is not None:
         described["offline"] = "offline (paper) model: whole-clip bidirectional masks, every word on its frames"
@@ -760,8 +784,9 @@ def evaluate(ckpt, dataset: Path, split: str = "test", lookahead_ms: int = 50, s
         results[name] = {"kind": "baseline" if name in BASELINES else "model", "description": described[name],
                          "lookahead_ms": spec.lookahead_frames * 50 if spec else None,
                          "predict_words": spec.predict_words if spec else None,
-                         "seeds": seeds if name not in BASELINES else 1, **scores}
-    for name in (b for b in BASELINES if b in results):
+                         "seeds": seeds if name not in BASELINES else n_takes if name == "another_take" else 1,
+                         **scores}
+    for name in (b for b in BASELINES if b in results and b != "another_take"):     # one motion each
         results[name]["diversity_cm"] = results[name]["diversity_upper_cm"] = None
     fgd_against_baselines(results, per_clip)
     return {
@@ -844,7 +869,8 @@ def format_table(result: dict) -> str:
     sem = result["semantics"]
     lines += ["", "FGD: per clip against that clip's ground truth (paired with its speech); FGDpool: whole split "
               "(Yoon et al.); FGDup: per clip, upper body in the hips' frame (no stance).",
-              "div / divup: how far two seeds' motions lie apart, whole body / upper body in the hips' frame.",
+              "div / divup: how far two seeds' (another_take: two takes') motions lie apart, whole body / upper "
+              "body in the hips' frame.",
               "Velocity: summed joint speed per mode, mean±std (compare with ground_truth).",
               f"gesture semantics (sem): chance {_fmt(sem['chance'])}, always-commonest-class "
               f"{_fmt(sem['majority_rate'])}" if sem["chance"] is not None
@@ -859,7 +885,9 @@ def format_table(result: dict) -> str:
         vs = r.get("fgd_vs") or {}
         parts = [f"{label} {vs[k]['ratio']:.2f} ({vs[k]['interval95'][0]:.2f}-{vs[k]['interval95'][1]:.2f})"
                  for k, label in (("fgd_upper/unmatched", "FGDup/Unmatched"), ("fgd_upper/mean_pose", "FGDup/mean pose"),
-                                  ("fgd/unmatched", "FGD/Unmatched"), ("fgd/mean_pose", "FGD/mean pose"))
+                                  ("fgd_upper/another_take", "FGDup/another take"),
+                                  ("fgd/unmatched", "FGD/Unmatched"), ("fgd/mean_pose", "FGD/mean pose"),
+                                  ("fgd/another_take", "FGD/another take"))
                  if k in vs and vs[k]["interval95"]]
         if parts:
             against.append(f"{name}: " + ", ".join(parts))

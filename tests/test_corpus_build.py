@@ -185,6 +185,47 @@ def test_strokes_sit_at_lexicon_word_onsets(corpora):
     assert hits / checked >= 0.8, (hits, checked)
 
 
+def test_test_clips_have_other_takes_of_their_motion_for_the_same_words(corpora):
+    from bodyformer.model.corpus.build import TEST_TAKES
+    from bodyformer.model.corpus.mocap import parse_bvh
+    from bodyformer.model.corpus.semantics import semantic_targets
+    from bodyformer.model.speech.transcripts import read_transcript
+
+    ds = corpora["a"]
+    man = _manifest(ds)
+    assert man["test_takes"] == TEST_TAKES
+    test = [c for c in man["clips"] if c["split"] == "test"]
+    assert test and sorted(p.name for p in (ds / "takes").glob("*.bvh")) == sorted(
+        f"{c['name']}.{k}.bvh" for c in test for k in range(1, TEST_TAKES + 1))
+    assert all("takes" not in c for c in man["clips"] if c["split"] != "test")
+    n_targets = 0
+    for clip in test:
+        own = (ds / "bvh" / f"{clip['name']}.bvh").read_text()
+        skel, _, motion = parse_bvh(ds / "bvh" / f"{clip['name']}.bvh")
+        texts = set()
+        classes = {e["class"] for e in clip["events"] if e["kind"] == "lexicon"}
+        targets = {t.onset_s for t in semantic_targets(read_transcript(ds / "tsv" / f"{clip['name']}.tsv"),
+                                                       classes=classes)}
+        assert targets <= {e["word_onset_s"] for e in clip["events"] if e["kind"] == "lexicon"}
+        n_targets += len(targets)
+        assert [t["take"] for t in clip["takes"]] == list(range(1, TEST_TAKES + 1))
+        for take in clip["takes"]:
+            path = ds / "takes" / f"{clip['name']}.{take['take']}.bvh"
+            text = path.read_text()
+            assert text.split("MOTION")[0] == own.split("MOTION")[0]      # the same skeleton and channels
+            _, _, t_motion = parse_bvh(path)
+            assert t_motion.shape == motion.shape                         # ... and length
+            texts.add(text)
+            # the same words: the semantic targets (the lexicon words that must have their gesture)
+            # get one in every take, its stroke placed by the same rule
+            mine = {e["word_onset_s"] for e in take["events"] if e["kind"] == "lexicon"}
+            assert targets <= mine and all(
+                e["word_onset_s"] - 0.25 <= e["stroke_s"] <= e["word_onset_s"] + 0.05
+                for e in take["events"] if e["kind"] == "lexicon")
+        assert own not in texts and len(texts) == TEST_TAKES               # every take is another motion
+    assert n_targets > 0
+
+
 def test_speaking_modes_all_occur(corpora):
     clips = _manifest(corpora["a"])["clips"] + _manifest(corpora["c"])["clips"]
     assert {s["mode"] for c in clips for s in c["sentences"]} == {"SS", "LS"}
@@ -229,3 +270,6 @@ def test_bad_mocap_folders_are_user_errors(tmp_path, capsys):
     assert main(["corpus", "build", "--mocap", str(tmp_path / "empty"), "--out", str(tmp_path / "o"),
                  "--hours", "-1"]) == 2
     assert "--hours must be more than 0" in capsys.readouterr().err
+    assert main(["corpus", "build", "--mocap", str(tmp_path / "empty"), "--out", str(tmp_path / "o"),
+                 "--takes", "-1"]) == 2
+    assert "--takes must be between 0 and 20" in capsys.readouterr().err

@@ -248,6 +248,42 @@ def test_offline_checkpoint_is_a_system(eval_dataset, tiny_checkpoint, tmp_path)
     assert "offline" in ev.format_table({"command": "x", **out})
 
 
+def test_other_takes_are_found_in_take_order(tmp_path):
+    (tmp_path / "takes").mkdir()
+    for name in ("clip01.2.bvh", "clip01.10.bvh", "clip01.1.bvh", "clip010.1.bvh", "clip01.x.bvh"):
+        (tmp_path / "takes" / name).write_text("")
+    assert [p.name for p in ev.other_takes(tmp_path, "clip01")] == ["clip01.1.bvh", "clip01.2.bvh", "clip01.10.bvh"]
+    assert ev.other_takes(tmp_path, "clip02") == [] and ev.other_takes(tmp_path / "none", "clip01") == []
+
+
+def test_another_take_is_a_baseline_scored_take_by_take(eval_dataset, tiny_checkpoint, tmp_path):
+    from bodyformer.model.synth import load_model
+
+    ds = tmp_path / "ds"
+    shutil.copytree(eval_dataset, ds, ignore=shutil.ignore_patterns("fgd-extractor*"))
+    (ds / "takes").mkdir()
+    # take 1 of each test clip is its own motion (scores as the ground truth), take 2 another clip's
+    for name, other in (("clip01", "clip02"), ("clip02", "clip00")):
+        shutil.copy(ds / "bvh" / f"{name}.bvh", ds / "takes" / f"{name}.1.bvh")
+        shutil.copy(ds / "bvh" / f"{other}.bvh", ds / "takes" / f"{name}.2.bvh")
+    out = ev.evaluate(load_model(tiny_checkpoint), ds, seeds=1, quick=True, extractor_steps=int(STEPS),
+                      progress=False)
+    s = out["systems"]
+    take = s["another_take"]
+    assert take["kind"] == "baseline" and take["seeds"] == 2
+    assert take["diversity_cm"] > 0                                   # two takes, two motions
+    assert 0 < take["maje_cm"] < s["unmatched"]["maje_cm"]            # half of it is the clip's own motion
+    assert take["fgd"] > 0
+    vs = s["streaming_50ms"]["fgd_vs"]["fgd/another_take"]
+    assert vs["ratio"] == pytest.approx(s["streaming_50ms"]["fgd"] / take["fgd"], rel=1e-6)
+    assert "another_take" in ev.format_table({"command": "x", **out})
+    (ds / "takes" / "clip02.2.bvh").unlink()
+    (ds / "takes" / "clip02.1.bvh").unlink()                          # a clip without takes: no row
+    out = ev.evaluate(load_model(tiny_checkpoint), ds, seeds=1, quick=True, extractor_steps=int(STEPS),
+                      progress=False)
+    assert "another_take" not in out["systems"]
+
+
 def test_the_upper_body_view_ignores_the_stance(tiny_checkpoint):
     """upper_body_in_hips_frame: turning the hips (the stance) and moving a leg leaves the upper
     body's feature unchanged; bending an arm changes it."""

@@ -77,6 +77,12 @@ VOICE_BASES = ["en", "en-us", "en-gb-scotland", "en-gb-x-rp", "en-029", "en-us-n
                "en-gb-x-gbcwmd"]
 VOICE_VARIANTS = ["m1", "m2", "m3", "m4", "m5", "m6", "m7", "f1", "f2", "f3", "f4", "f5"]
 
+# Other takes of each test clip's motion (`takes/NAME.K.bvh`): the same speech, every motion draw made
+# again by the same rule from generator [seed, TAKE_STREAM + clip index, K]. What a perfect model of the
+# corpus could produce; `bodyformer eval` scores them as the another_take baseline.
+TEST_TAKES = 4
+TAKE_STREAM = 9000
+
 # Words that never take a beat.
 FUNCTION_WORDS = set("""a an the and or but so of to in on at by for with from as is are was were be been
 am i you he she it we they me him her us them my your his its our their this that these those there here
@@ -108,6 +114,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--piper-splits", default="train,validation,test",
                         help="splits where Piper may speak (default all; `test` keeps its voice unseen in "
                              "training, with the same test split as the default)")
+    parser.add_argument("--takes", type=int, default=TEST_TAKES, metavar="N",
+                        help=f"other takes of each test clip's motion, the same speech with its gestures, beats, "
+                             f"idle motion and stance drawn again by the same rule, in takes/ (default "
+                             f"{TEST_TAKES}; `bodyformer eval` scores them as what a perfect model could do)")
 
 
 @dataclass
@@ -211,8 +221,10 @@ def _beat_word(text: str, lexicon: Lexicon) -> bool:
 
 def make_clip(index: int, name: str, split: str, seed: int, lib: Library, lexicon: Lexicon,
               text_set: texts.TextSet, voices: list[str], clip_s: tuple[float, float],
-              engine: str = "espeak") -> dict:
-    """Plan, speak and compose one clip. Returns audio, words, motion and its manifest entry."""
+              engine: str = "espeak", n_takes: int = 0) -> dict:
+    """Plan, speak and compose one clip. Returns audio, words, motion, its manifest entry and, for a
+    test clip, ``n_takes`` other takes of its motion (each from a generator of its own, so the clip's
+    own files do not depend on how many there are)."""
     rng = np.random.default_rng([seed, 1000 + index])
     voice = voices[rng.integers(len(voices))]
     if engine == "piper":
@@ -248,13 +260,9 @@ def make_clip(index: int, name: str, split: str, seed: int, lib: Library, lexico
     n_frames = int(math.ceil(len(audio) / SAMPLES_PER_FRAME))
     audio = np.pad(audio, (0, n_frames * SAMPLES_PER_FRAME - len(audio)))
 
-    placed, events = _schedule(rng, plans, words, lib, lexicon, n_frames)
-
-    stance = lib.stills[rng.integers(len(lib.stills))]
-    stance_frame = int(rng.integers(stance.quats.shape[0]))
-    idle = idle_layer(lib.stills, n_frames, rng)
-    quats, hips = compose(lib.skel, n_frames, stance, stance_frame, idle, placed)
-    motion = quats_to_motion(lib.skel, quats, hips)
+    motion, events = draw_motion(rng, plans, words, lib, lexicon, n_frames)
+    takes = [draw_motion(np.random.default_rng([seed, TAKE_STREAM + index, k]), plans, words, lib, lexicon,
+                         n_frames) for k in range(1, n_takes + 1)] if split == "test" else []
     entry = {
         "name": name, "split": split, "tts": engine, "voice": voice, "rate_wpm": rate, "pitch": pitch,
         "pitch_range": pitch_range, "duration_s": round(n_frames / FPS, 3), "frames": n_frames,
@@ -262,7 +270,22 @@ def make_clip(index: int, name: str, split: str, seed: int, lib: Library, lexico
                        "mode": "LS" if p.end_s - p.start_s >= LONG_SPEECH_S else "SS"} for p in plans],
         "events": events,
     }
-    return {"audio": audio, "words": [(w[0], w[1], w[2]) for w in words], "motion": motion, "entry": entry}
+    if takes:
+        entry["takes"] = [{"take": k, "events": ev} for k, (_, ev) in enumerate(takes, start=1)]
+    return {"audio": audio, "words": [(w[0], w[1], w[2]) for w in words], "motion": motion, "entry": entry,
+            "takes": [m for m, _ in takes]}
+
+
+def draw_motion(rng: np.random.Generator, plans: list[SentencePlan], words, lib: Library, lexicon: Lexicon,
+                n_frames: int) -> tuple[np.ndarray, list[dict]]:
+    """One take of a clip's motion for its words, every draw from ``rng``: the gesture events, the stance,
+    the idle motion. Returns the BVH channel motion and the events' manifest entries."""
+    placed, events = _schedule(rng, plans, words, lib, lexicon, n_frames)
+    stance = lib.stills[rng.integers(len(lib.stills))]
+    stance_frame = int(rng.integers(stance.quats.shape[0]))
+    idle = idle_layer(lib.stills, n_frames, rng)
+    quats, hips = compose(lib.skel, n_frames, stance, stance_frame, idle, placed)
+    return quats_to_motion(lib.skel, quats, hips), events
 
 
 def shorten_hold(skel: Skeleton, quats: np.ndarray, stroke: int, n_keep: int) -> np.ndarray:
@@ -379,6 +402,9 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--clip-seconds: clips must be at least 4 s long.")
     if args.clips is None and not args.hours > 0:
         raise UserError(f"--hours must be more than 0, got {args.hours:g}.")
+    n_takes = int(getattr(args, "takes", TEST_TAKES))
+    if not 0 <= n_takes <= 20:
+        raise UserError(f"--takes must be between 0 and 20, got {n_takes}.")
     extra_hours = float(getattr(args, "extra_train_hours", 0.0) or 0.0)
     if extra_hours < 0:
         raise UserError("--extra-train-hours must be 0 or more.")
@@ -389,7 +415,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--clips must be at least 1.")
     n_extra = int(round(extra_hours * 3600 / ((lo_s + hi_s) / 2)))
     out: Path = args.out
-    for sub in ("wav", "bvh", "tsv"):
+    for sub in ("wav", "bvh", "tsv") + (("takes",) if n_takes else ()):
         (out / sub).mkdir(parents=True, exist_ok=True)
     splits = clip_splits(n_clips, args.seed) + ["train"] * n_extra
     text_sets = texts.split_texts(args.seed)
@@ -400,15 +426,18 @@ def run(args: argparse.Namespace) -> int:
         name = f"{split}_{i:04d}"
         engine = clip_engine(args.seed, i, split, engines, piper_fraction, piper_splits)
         clip = make_clip(i, name, split, args.seed, lib, lexicon, text_sets[split], voices[split], (lo_s, hi_s),
-                         engine)
+                         engine, n_takes)
         write_wav(out / "wav" / f"{name}.wav", clip["audio"], SAMPLE_RATE_HZ)
         write_tsv(out / "tsv" / f"{name}.tsv", [Word(t, s, e) for (t, s, e) in clip["words"]])
         _write_text(out / "bvh" / f"{name}.bvh", format_bvh(lib.skel, clip["motion"], FPS))
+        for k, take in enumerate(clip["takes"], start=1):
+            _write_text(out / "takes" / f"{name}.{k}.bvh", format_bvh(lib.skel, take, FPS))
         entries.append(clip["entry"])
     hours = sum(e["duration_s"] for e in entries) / 3600
     manifest = {
         "format": "bodyformer-corpus", "version": 2, "seed": args.seed, "fps": FPS,
         "sample_rate_hz": SAMPLE_RATE_HZ, "hours": round(hours, 4), "extra_train_clips": n_extra,
+        "test_takes": n_takes,
         "mocap_files": lib.n_files, "units": {c: len(u) for c, u in sorted(lib.units.items())},
         "still_stretches": len(lib.stills), "voices": voices,
         "tts": {"engines": engines, "piper_voice": PIPER_VOICE if "piper" in engines else None,
@@ -443,6 +472,17 @@ def _piper_readme(manifest: dict) -> str:
   prosody noise the pitch draws; word times are the voice's own phoneme durations (see `tts.py`)."""
 
 
+def _takes_readme(manifest: dict) -> str:
+    n = manifest.get("test_takes", 0)
+    if not n:
+        return ""
+    return f"""
+- **Other takes** (`takes/NAME.K.bvh`, K = 1-{n}): for every test clip, {n} more motions for the same
+  speech, each with its gestures, beats, idle motion and stance drawn again by the same rule (listed under
+  the clip's `takes` in the manifest). Not training data: what a perfect model of this corpus could make,
+  for `bodyformer eval`'s another_take baseline."""
+
+
 def _readme(manifest: dict) -> str:
     units = ", ".join(f"{c} {n}" for c, n in manifest["units"].items())
     digest = hashlib.sha256(json.dumps(manifest["clips"], sort_keys=True).encode()).hexdigest()[:16]
@@ -472,7 +512,7 @@ source mocap clip). Manifest digest: {digest}.
   joint rotations; the legs and hips hold a stance taken from a still frame; the root does not drift.
   The skeleton, hierarchy and channels are those of the source files (centimetres).
 - **Splits**: train / validation / test by clip; the test split uses voices and text (short pieces and
-  clauses) that the training split never uses.
+  clauses) that the training split never uses.{_takes_readme(manifest)}
 
 It is not natural conversation: speech is a synthesiser's, and gestures are real but placed by rule.
 
