@@ -226,6 +226,21 @@ def test_test_clips_have_other_takes_of_their_motion_for_the_same_words(corpora)
     assert n_targets > 0
 
 
+def test_a_take_does_not_depend_on_how_many_and_a_rebuild_leaves_no_stale_takes(corpora, tmp_path):
+    import shutil
+
+    out = tmp_path / "again"
+    shutil.copytree(corpora["a"], out)                 # four takes a test clip already there
+    rc = main(["corpus", "build", "--mocap", str(MOCAP), "--out", str(out), "--seed", "5", "--clips", "3",
+               "--max-mocap", "24", "--clip-seconds", "12", "16", "--takes", "1"])
+    assert rc == 0
+    takes = sorted((out / "takes").glob("*.bvh"))
+    assert [p.name.split(".", 1)[1] for p in takes] == ["1.bvh"] * len(takes) and takes
+    for p in takes:
+        assert p.read_bytes() == (corpora["a"] / "takes" / p.name).read_bytes()
+    assert _manifest(out)["test_takes"] == 1
+
+
 def test_speaking_modes_all_occur(corpora):
     clips = _manifest(corpora["a"])["clips"] + _manifest(corpora["c"])["clips"]
     assert {s["mode"] for c in clips for s in c["sentences"]} == {"SS", "LS"}

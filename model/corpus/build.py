@@ -417,6 +417,8 @@ def run(args: argparse.Namespace) -> int:
     out: Path = args.out
     for sub in ("wav", "bvh", "tsv") + (("takes",) if n_takes else ()):
         (out / sub).mkdir(parents=True, exist_ok=True)
+    for stale in (out / "takes").glob("*.bvh"):    # a build before this one's (other seed, more takes)
+        stale.unlink()
     splits = clip_splits(n_clips, args.seed) + ["train"] * n_extra
     text_sets = texts.split_texts(args.seed)
     voices = voice_splits(args.seed)
