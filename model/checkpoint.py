@@ -22,8 +22,6 @@ version, keys, shapes and finiteness, and raises UserError with one sentence for
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +31,7 @@ import torch
 from bodyformer.model.bodyformer import BodyFormer
 from bodyformer.model.config import ModelConfig
 from bodyformer.model.errors import UserError
+from bodyformer.model.files import atomic_output
 
 FORMAT = "bodyformer-live"
 VERSION = 1
@@ -122,17 +121,8 @@ def save_checkpoint(path, model: BodyFormer, config: ModelConfig, stats: dict, p
     for key in ("skeleton", "trained", "extra"):
         _check_plain(ckpt[key], key)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(ckpt, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_output(path, "wb", fsync=True) as f:
+        torch.save(ckpt, f)
     return path
 
 

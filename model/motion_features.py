@@ -22,15 +22,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.files import atomic_output
 
 FORMAT = "bodyformer-fgd-extractor"
 VERSION = 1
@@ -132,10 +131,8 @@ class MotionFeatureExtractor:
                  "encoder": {k: v.detach().cpu().clone() for k, v in self.encoder.state_dict().items()}}
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-            os.close(fd)
-            torch.save(state, tmp)
-            os.replace(tmp, path)
+            with atomic_output(path, "wb") as f:
+                torch.save(state, f)
         except OSError as exc:
             raise UserError(f"cannot write the FGD extractor to {path} ({exc.strerror}); "
                             "pass --extractor FILE in a writable folder") from None

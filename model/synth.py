@@ -14,12 +14,12 @@ from __future__ import annotations
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.files import atomic_output
 from bodyformer.model.variety import DEFAULT_VARIETY, add_variety_argument, check_variety
 
 CHUNK_SAMPLES = 800
@@ -133,14 +133,12 @@ def write_output(path: Path, ckpt, poses: np.ndarray, modes: np.ndarray) -> None
         write_bvh(path, clip_to_bvh(clip, decoder.units_m))
         return
     hips, bones = decoder.humanoid(clip)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
+    with atomic_output(path, "w") as f:
         for k in range(len(poses)):
             f.write(json.dumps({"frame": k, "time_s": k / 20, "mode": ["NS", "SS", "LS"][int(modes[k])],
                                 "root": [round(float(v), 5) for v in hips[k]],
                                 "humanoid": {b: [round(float(v), 5) for v in q[k]] for b, q in bones.items()},
                                 "pose": [round(float(v), 5) for v in poses[k]]}) + "\n")
-    os.replace(tmp, path)
 
 
 def speed_ratio(ckpt, poses, modes) -> dict:

@@ -20,7 +20,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -93,8 +92,8 @@ class BvhWriter:
     def close(self) -> None:
         text = "\n".join(["HIERARCHY", *self.hierarchy(), "MOTION", f"Frames: {len(self.frames)}",
                           f"Frame Time: {1.0 / self.fps:.8f}", *self.frames]) + "\n"
-        fd, tmp = tempfile.mkstemp(prefix=self.path.name + ".", dir=self.path.parent or ".")
-        with os.fdopen(fd, "w") as f:
+        tmp = self.path.with_name(f".{self.path.name}.tmp")    # open(): the umask's mode, unlike mkstemp's 0600
+        with open(tmp, "w") as f:
             f.write(text)
         os.replace(tmp, self.path)
 

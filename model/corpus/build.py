@@ -58,6 +58,7 @@ from bodyformer.model.corpus.tts import PIPER_VOICE, SpeechRequest, check_espeak
 from bodyformer.model.corpus.units import (GestureUnit, StillStretch, extract_still, extract_unit, stillest,
                                            unit_speed)
 from bodyformer.model.errors import UserError
+from bodyformer.model.files import atomic_output
 
 SAMPLE_RATE_HZ = 16000
 SAMPLES_PER_FRAME = SAMPLE_RATE_HZ // FPS
@@ -458,9 +459,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8", newline="\n")
-    tmp.replace(path)
+    with atomic_output(path, "w", encoding="utf-8", newline="\n") as f:
+        f.write(text)
 
 
 def _piper_readme(manifest: dict) -> str:

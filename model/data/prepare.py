@@ -36,9 +36,7 @@ from __future__ import annotations
 import hashlib
 import zlib
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +44,7 @@ import numpy as np
 from bodyformer.model.data.cache import CACHE_FORMAT, CACHE_VERSION
 from bodyformer.model.data.layouts import ClipFiles, detect_layout, list_clips
 from bodyformer.model.errors import UserError
+from bodyformer.model.files import atomic_output
 
 FEATURE_VERSION = 2  # bump when a per-clip feature changes meaning (2: predictions never guess a lexicon word)
 N_PREDICTED = 3
@@ -238,21 +237,13 @@ def _predicted_joint_idx(motion) -> list[int]:
 # --------------------------------------------------------------------------- whole dataset
 
 def _atomic_savez(path: Path, **arrays) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp.npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_output(path, "wb", suffix=".tmp.npz") as f:
+        np.savez(f, **arrays)
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
+    with atomic_output(path, "w") as f:
         f.write(text)
-    os.replace(tmp, path)
 
 
 def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_state=None,

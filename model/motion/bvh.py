@@ -15,13 +15,13 @@ malformed raises `FormatError(path, message, line)`.
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from bodyformer.model.errors import FormatError
+from bodyformer.model.files import atomic_output
 
 POSITION_CHANNELS = ("Xposition", "Yposition", "Zposition")
 ROTATION_CHANNELS = ("Xrotation", "Yrotation", "Zrotation")
@@ -323,23 +323,11 @@ def write_bvh(path, bvh: Bvh) -> None:
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    folder = path.parent if str(path.parent) else Path(".")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+        with atomic_output(path, "w", fsync=True, encoding="utf-8", newline="\n") as f:
+            f.write(text)
     except OSError as exc:
         raise FormatError(path, f"cannot be written ({exc.strerror}); check the folder") from None
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 class BvhStreamWriter:

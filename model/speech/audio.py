@@ -20,15 +20,14 @@ with the offline ``resample`` to ``STREAMING_RESAMPLE_TOLERANCE`` (float roundin
 from __future__ import annotations
 
 import math
-import os
 import struct
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from scipy.signal import firwin, resample_poly
 
 from bodyformer.model.errors import FormatError, UserError
+from bodyformer.model.files import atomic_output
 
 SAMPLE_RATE_HZ = 16000
 FPS = 20
@@ -135,16 +134,9 @@ def write_wav(path, audio: np.ndarray, sr_hz: int = SAMPLE_RATE_HZ) -> None:
     header = b"RIFF" + struct.pack("<I", 36 + len(pcm)) + b"WAVE"
     header += b"fmt " + struct.pack("<IHHIIHH", 16, _FORMAT_PCM, 1, int(sr_hz), int(sr_hz) * 2, 2, 16)
     header += b"data" + struct.pack("<I", len(pcm))
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(header)
-            f.write(pcm)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_output(path, "wb") as f:
+        f.write(header)
+        f.write(pcm)
 
 
 def _ratio(sr_from: int, sr_to: int) -> tuple[int, int]:

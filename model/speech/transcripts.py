@@ -21,13 +21,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 from bodyformer.model.errors import FormatError, UserError
+from bodyformer.model.files import atomic_output
 
 
 @dataclass(frozen=True)
@@ -165,12 +164,5 @@ def write_tsv(path, words) -> None:
         if "\t" in w.text or "\n" in w.text:
             raise UserError(f"word {w.text!r} contains a TAB or newline and cannot be written as TSV.")
         lines.append(f"{_format_time(w.start_s)}\t{_format_time(w.end_s)}\t{w.text}\n")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.writelines(lines)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_output(path, "w", encoding="utf-8", newline="\n") as f:
+        f.writelines(lines)

@@ -1,0 +1,61 @@
+"""Output files are written whole and get the mode the umask gives (model/files.py)."""
+from __future__ import annotations
+
+import os
+import stat
+
+import numpy as np
+import pytest
+
+from bodyformer.model.files import atomic_output, new_file_mode
+
+
+@pytest.fixture
+def umask_022():
+    old = os.umask(0o022)
+    yield
+    os.umask(old)
+
+
+def _mode(path) -> int:
+    return stat.S_IMODE(os.stat(path).st_mode)
+
+
+def test_a_finished_file_has_the_umask_mode_not_mkstemps_0600(tmp_path, umask_022):
+    assert new_file_mode() == 0o644
+    with atomic_output(tmp_path / "a.txt") as f:
+        f.write("hello\n")
+    assert (tmp_path / "a.txt").read_text() == "hello\n" and _mode(tmp_path / "a.txt") == 0o644
+    os.umask(0o077)
+    with atomic_output(tmp_path / "b.bin", "wb", fsync=True) as f:
+        f.write(b"\x00\x01")
+    assert _mode(tmp_path / "b.bin") == 0o600
+
+
+def test_an_error_while_writing_leaves_the_old_file_and_no_temporary(tmp_path, umask_022):
+    target = tmp_path / "keep.txt"
+    target.write_text("old\n")
+    with pytest.raises(RuntimeError):
+        with atomic_output(target) as f:
+            f.write("half a fi")
+            raise RuntimeError("stopped")
+    assert target.read_text() == "old\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
+
+
+def test_the_project_writers_give_readable_files(tmp_path, umask_022):
+    from bodyformer.model.motion.bvh import read_bvh, write_bvh
+    from bodyformer.model.speech.audio import read_wav, write_wav
+    from bodyformer.model.speech.transcripts import Word, read_transcript, write_tsv
+    from datasets import make_tiny_dataset
+
+    write_wav(tmp_path / "a.wav", np.zeros(1600, np.float32), 16000)
+    write_tsv(tmp_path / "a.tsv", [Word("hello", 0.1, 0.4)])
+    ds = make_tiny_dataset(tmp_path / "ds")
+    bvh = read_bvh(next((ds / "bvh").glob("*.bvh")))
+    write_bvh(tmp_path / "a.bvh", bvh)
+    for name in ("a.wav", "a.tsv", "a.bvh"):
+        assert _mode(tmp_path / name) == 0o644, name
+    assert read_wav(tmp_path / "a.wav")[0].shape == (1600,)
+    assert [w.text for w in read_transcript(tmp_path / "a.tsv")] == ["hello"]
+    assert read_bvh(tmp_path / "a.bvh").num_frames == bvh.num_frames
