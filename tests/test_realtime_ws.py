@@ -294,7 +294,8 @@ def test_without_the_viewer_files_the_page_says_why_and_the_stream_still_works(t
         assert srv.describe_viewer().startswith("viewer: not available: this install has no viewer page")
         assert srv.describe_viewer().endswith(f"the pose stream is at ws://127.0.0.1:{srv.port}/")
         page = exchange(srv.port, f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{srv.port}\r\n\r\n".encode())
-        assert status(page) == 404 and b"The viewer is not available" in page and b"checkout" in page
+        assert status(page) == 404 and b"The viewer is not available" in page and b"pose stream" in page
+        assert str(tmp_path).encode() not in page                   # no server path goes to the network
 
         async def hello():
             async with connect(srv.stream_url) as ws:

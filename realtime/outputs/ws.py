@@ -531,7 +531,9 @@ class WsServer:
         from websockets.http11 import Response
 
         if self.viewer_problem is not None and url_path.split("?", 1)[0] in ("/", "/" + VIEWER_PAGE):
-            return connection.respond(404, f"The viewer is not available: {self.viewer_problem}.\n")
+            # the reason, with its file path, goes to the terminal only (describe_viewer), not to the network
+            return connection.respond(404, "The viewer is not available in this install of BodyFormer Live "
+                                           "(its terminal says why); the WebSocket pose stream is served here.\n")
         path = resolve_static_path(self.static_dir, url_path)
         if path is None:
             return connection.respond(404, "Not found.\n")
