@@ -64,10 +64,29 @@ def _no_named_semaphores_for_progress_bars() -> None:
     tqdm.set_lock(threading.RLock())
 
 
+# How much lower the recogniser's CPU priority is than the pose path's (nice(2) steps). Words come 0.5-1 s
+# late anyway, so a few milliseconds more cost nothing there, while a pose late by as much is an
+# underrun. On two cores, `bodyformer demo` with Whisper, six runs each: 11 late poses of 1,884 at
+# niceness 10 against 21 at 0, p99 latency 156 against 159 ms, every word still recognised
+# (docs/RESULTS.md, "The recogniser at a lower priority").
+ASR_NICENESS = 10
+
+
+def _yield_the_cpu() -> None:
+    """Lower this process's priority before it starts any thread (Linux: threads inherit it)."""
+    import os
+
+    try:
+        os.nice(ASR_NICENESS)
+    except (AttributeError, OSError):    # no nice() (Windows) or not allowed: run at the same priority
+        pass
+
+
 def _child(name, vosk_model, whisper_model, pca_state, inbox, outbox, max_backlog_s):
     import logging
     import os
 
+    _yield_the_cpu()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 

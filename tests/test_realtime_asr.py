@@ -273,3 +273,33 @@ def test_a_killed_recogniser_process_leaves_no_semaphore_to_warn_about(tmp_path,
     assert r.returncode == 0, r.stderr
     leaked = "leaked semaphore" in r.stderr
     assert leaked == (fix == "no-fix"), r.stderr
+
+
+NICENESS_SCRIPT = '''
+import os
+import threading
+
+from bodyformer.realtime.asr_process import ASR_NICENESS, _yield_the_cpu
+
+before = os.nice(0)
+_yield_the_cpu()
+seen = {}
+t = threading.Thread(target=lambda: seen.update(thread=os.getpriority(os.PRIO_PROCESS, threading.get_native_id())))
+t.start()
+t.join()
+print(before, os.nice(0), seen["thread"], ASR_NICENESS)
+'''
+
+
+def test_the_recogniser_process_yields_the_cpu_to_the_pose_path_and_its_threads_too():
+    """_yield_the_cpu (first thing in the recogniser's process) lowers that process's priority, and the
+    threads it starts afterwards (Whisper's, pocketsphinx's) inherit it; the caller's own is untouched."""
+    import os
+    import sys
+
+    parent = os.nice(0)
+    r = subprocess.run([sys.executable, "-c", NICENESS_SCRIPT], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    before, after, thread, step = map(int, r.stdout.split())
+    assert before == parent and after == min(19, parent + step) and thread == after and step > 0
+    assert os.nice(0) == parent
