@@ -50,6 +50,7 @@ import numpy as np
 from bodyformer.model.data.cache import TrainingData
 from bodyformer.model.data.crops import crop_dataset, keyword_data_sources
 from bodyformer.model.errors import UserError
+from bodyformer.model.files import atomic_output
 
 STAGES = ("pretrain-speech", "pretrain-motion", "crossmodal")
 STAGE_LR = {"pretrain-speech": 1e-4, "pretrain-motion": 1e-4, "crossmodal": 1e-5}
@@ -707,7 +708,6 @@ def plot_losses(metrics_path, png_path) -> None:
         if rs:
             ax.legend(fontsize=8)
     fig.tight_layout()
-    tmp = Path(png_path).with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=90)
+    with atomic_output(png_path, "wb", suffix=".tmp.png") as f:
+        fig.savefig(f, format="png", dpi=90)
     plt.close(fig)
-    os.replace(tmp, png_path)

@@ -19,7 +19,6 @@ With --fast (a WAV as fast as possible) there is no schedule: each pose is sent 
 from __future__ import annotations
 
 import json
-import os
 import sys
 import threading
 import time
@@ -30,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.files import atomic_output
 from bodyformer.model.variety import DEFAULT_VARIETY, check_variety
 from bodyformer.realtime.histogram import Histogram
 
@@ -703,9 +703,8 @@ def format_summary(s: dict) -> str:
 def write_json_atomic(path, data) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
+    with atomic_output(path) as f:
+        f.write(json.dumps(data, indent=1))
 
 
 def print_err(msg: str) -> None:

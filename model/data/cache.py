@@ -24,13 +24,13 @@
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.files import atomic_output
 
 CACHE_FORMAT, CACHE_VERSION = "bodyformer-cache", 1
 TPRIME_CAP = 200
@@ -154,12 +154,10 @@ class TrainingData:
                 "speech_dim": self.speech_dim, "mel_dim": 27, "pose_dim": self.pose_dim,
                 "clips": infos, "skeleton": self.skeleton, "keyword_classes": list(self.keyword_classes),
                 **(extra_meta or {})}
-        tmp = cache_dir / "data.tmp.npz"
-        np.savez(tmp, **arrays)
-        os.replace(tmp, cache_dir / "data.npz")
-        tmp_meta = cache_dir / "meta.json.tmp"
-        tmp_meta.write_text(json.dumps(meta, indent=1))
-        os.replace(tmp_meta, cache_dir / "meta.json")
+        with atomic_output(cache_dir / "data.npz", "wb", suffix=".tmp.npz") as f:
+            np.savez(f, **arrays)
+        with atomic_output(cache_dir / "meta.json") as f:
+            f.write(json.dumps(meta, indent=1))
 
 
 def _load_clip(arrays, files, i, info, npz_path, speech_view: str = "live") -> dict:
