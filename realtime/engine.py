@@ -177,10 +177,9 @@ class PoseOutputs:
         from bodyformer.model.motion.rotations import matrix_to_quat
 
         clip = self.decoder.clip(pose_vector[None])
-        _, bones = self.decoder.humanoid(clip)
-        local = matrix_to_quat(clip.local_rot[0])
-        humanoid = np.stack([bones[b][0] for b in self.bones])
-        return clip, self.root_position(clip), np.concatenate([local, humanoid])
+        humanoid = self.retarget.normalized_matrix_stack(clip.local_rot[0])   # (B, 3, 3), self.bones order
+        quats = matrix_to_quat(np.concatenate([clip.local_rot[0], humanoid]))  # one call: 20 fps, per pose
+        return clip, self.root_position(clip), quats
 
 
 class Engine:

@@ -169,3 +169,29 @@ def test_trinity_rest_pose_is_already_almost_the_tpose(trinity):
     for b in ("Hips", "Spine", "Chest", "Head", "LeftUpperArm", "LeftLowerArm", "RightUpperArm",
               "LeftUpperLeg", "LeftLowerLeg", "LeftFoot"):
         assert _angle_deg(q[b]) < 10.0, b
+
+
+@needs_shared
+@pytest.mark.parametrize("which", ["bandai", "trinity"])
+def test_batched_bones_follow_the_per_bone_definition(which, bandai, trinity):
+    """All bones in one array (the live path, one pose at a time) give what the module docstring
+    defines bone by bone, N_b = W_b @ Wt_b^T and N_parent^T @ N_b, on real mocap frames."""
+    from bodyformer.model.motion.skeleton import world_transforms
+
+    clip = bandai[1][2] if which == "bandai" else trinity
+    skel = bandai[0] if which == "bandai" else trinity.skeleton
+    rt = HumanoidRetarget(skel)
+    local = clip.local_rot[np.linspace(0, len(clip.local_rot) - 1, 12).astype(int)]
+    W, _ = world_transforms(skel, local, np.zeros(local.shape[:-1]))
+    N = {b: W[:, j] @ rt.tpose_world[j].T for b, j in rt.joint_of.items()}
+    stack = rt.normalized_matrix_stack(local)
+    q = rt.to_normalized(local)
+    assert stack.shape == (len(local), len(rt.bones), 3, 3)
+    for i, b in enumerate(rt.bones):
+        parent = rt.parent_bone[b]
+        expect = N[b] if parent is None else np.swapaxes(N[parent], -1, -2) @ N[b]
+        assert np.allclose(stack[:, i], expect, atol=1e-12), b
+        assert np.allclose(q[b], rot.matrix_to_quat(expect), atol=1e-12), b
+    one = rt.normalized_matrix_stack(local[5])                 # one pose, (J, 3, 3)
+    assert np.array_equal(one, stack[5])
+    assert not np.allclose(stack[0], stack[-1])                # the frames do differ

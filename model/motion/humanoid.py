@@ -215,6 +215,14 @@ class HumanoidRetarget:
                               else np.asarray(reference_rot, dtype=np.float64).reshape(J, 3, 3))
         self.tpose_world = self._build_tpose()
         self.tpose_local = self._local_from_world(self.tpose_world)
+        # the same bones as index arrays, in `self.bones` order, for the per-frame path
+        self._bone_joints = np.array([self.joint_of[b] for b in self.bones], dtype=np.int64)
+        self._tpose_world_T = np.swapaxes(self.tpose_world[self._bone_joints], -1, -2)
+        slot = {b: i for i, b in enumerate(self.bones)}
+        self._parent_slots = np.array([slot.get(self.parent_bone[b], i) for i, b in enumerate(self.bones)],
+                                      dtype=np.int64)
+        self._root_slots = np.array([i for i, b in enumerate(self.bones) if self.parent_bone[b] is None],
+                                    dtype=np.int64)
 
     # ---------------------------------------------------------------- T-pose construction
 
@@ -334,22 +342,32 @@ class HumanoidRetarget:
 
     def normalized_world(self, local_rot: np.ndarray) -> dict[str, np.ndarray]:
         """bone -> world rotation matrices (..., 3, 3) in the normalized frame."""
+        N = self._normalized_world_stack(local_rot)
+        return {b: N[..., i, :, :] for i, b in enumerate(self.bones)}
+
+    def _normalized_world_stack(self, local_rot: np.ndarray) -> np.ndarray:
+        """(..., B, 3, 3): N_b = W_b @ Wt_b^T for every bone, in `self.bones` order."""
         local_rot = np.asarray(local_rot, dtype=np.float64)
         W, _ = world_transforms(self.skeleton, local_rot, np.zeros(local_rot.shape[:-1]))
-        return {b: W[..., j, :, :] @ self.tpose_world[j].T for b, j in self.joint_of.items()}
+        return W[..., self._bone_joints, :, :] @ self._tpose_world_T
+
+    def normalized_matrix_stack(self, local_rot: np.ndarray) -> np.ndarray:
+        """(..., B, 3, 3): each bone's rotation local to its humanoid parent, relative to the
+        T-pose (N_parent^T @ N_b; Hips: N_hips), in `self.bones` order."""
+        N = self._normalized_world_stack(local_rot)
+        out = np.swapaxes(N[..., self._parent_slots, :, :], -1, -2) @ N
+        out[..., self._root_slots, :, :] = N[..., self._root_slots, :, :]
+        return out
 
     def to_normalized_matrices(self, local_rot: np.ndarray) -> dict[str, np.ndarray]:
         """bone -> rotation (..., 3, 3) local to its humanoid parent, relative to the T-pose."""
-        N = self.normalized_world(local_rot)
-        out = {}
-        for b in self.bones:
-            parent = self.parent_bone[b]
-            out[b] = N[b] if parent is None else np.swapaxes(N[parent], -1, -2) @ N[b]
-        return out
+        out = self.normalized_matrix_stack(local_rot)
+        return {b: out[..., i, :, :] for i, b in enumerate(self.bones)}
 
     def to_normalized(self, local_rot: np.ndarray) -> dict[str, np.ndarray]:
         """bone -> quaternions (..., 4) xyzw; local_rot is (F, J, 3, 3) or (J, 3, 3)."""
-        return {b: rot.matrix_to_quat(R) for b, R in self.to_normalized_matrices(local_rot).items()}
+        q = rot.matrix_to_quat(self.normalized_matrix_stack(local_rot))
+        return {b: q[..., i, :] for i, b in enumerate(self.bones)}
 
     def to_vrm(self, local_rot: np.ndarray) -> dict[str, np.ndarray]:
         """Like `to_normalized`, keyed by VRM 1.0 names (three.js / WebSocket 'humanoid')."""
