@@ -23,6 +23,7 @@ Conventions
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 KERNEL = 3
@@ -35,12 +36,19 @@ RECEPTIVE_FIELD = 1 + (KERNEL - 1) * sum(DILATIONS)     # 37 frames, 1.85 s
 class _Block(nn.Module):
     def __init__(self, channels: int, dilation: int):
         super().__init__()
+        self.dilation = dilation
         self.pad = (KERNEL - 1) * dilation
         self.conv = nn.Conv1d(channels, channels, KERNEL, dilation=dilation)
         self.norm = nn.LayerNorm(channels)
 
     def forward(self, h):                                   # (B, C, T) -> (B, C, T - pad)
-        y = self.conv(h)                                    # "valid": output frame i reads i..i+pad
+        if h.shape[-1] == self.pad + 1:
+            # one output frame (a stream's step): the same sum as one matrix product over its
+            # KERNEL taps; conv1d's call costs about six times as much at this size
+            taps = h[..., ::self.dilation].flatten(1)       # (B, C * KERNEL), tap-minor like the weight
+            y = F.linear(taps, self.conv.weight.flatten(1), self.conv.bias)[..., None]
+        else:
+            y = self.conv(h)                                # "valid": output frame i reads i..i+pad
         return h[..., self.pad:] + torch.relu(self.norm(y.transpose(1, 2)).transpose(1, 2))
 
 

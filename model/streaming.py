@@ -16,6 +16,8 @@ its self-attention keys/values of the last W-1 poses and the cross-attention key
 encoder states that a later pose can still see. Both are bounded, so an unbounded stream costs the
 same at frame 100,000 as at frame 1,000; the only growing number is the absolute frame index t that
 GPE takes (training covers t < 2^20 through random start offsets, Decision 3).
+A step's masks depend only on how far its keys start from its queries and on their counts, so
+`StepMasks` makes each once: with full caches every frame asks for the same three.
 
 The StreamingGenerator is sans-I/O: feed it normalised speech frames, get normalised poses back.
 Inputs and outputs are in the model's normalised space (speech and pose already divided by the
@@ -58,6 +60,31 @@ def band_mask(q_idx: torch.Tensor, k_idx: torch.Tensor, past: int | None, future
         return allowed
     bias = -slopes.to(diff.device)[:, None, None] * diff.abs().to(torch.float32)[None]
     return bias.masked_fill(~allowed[None], float("-inf"))[None]
+
+
+class StepMasks:
+    """`band_mask` for a stream's step: C queries from frame q0 and n_k keys from frame k0, both
+    contiguous. The mask depends only on k0 - q0 and the sizes, so once the caches are full a
+    stream asks for the same few masks every frame: they are made once and kept (at most
+    MAX_KEPT, forgotten all at once beyond that, as while the caches fill)."""
+
+    MAX_KEPT = 256
+
+    def __init__(self, slopes: torch.Tensor | None, device=None):
+        self.slopes = slopes
+        self.device = device
+        self.kept: dict[tuple, torch.Tensor] = {}
+
+    def __call__(self, q0: int, n_q: int, k0: int, n_k: int, past: int | None, future: int | None):
+        key = (k0 - q0, n_q, n_k, past, future)
+        mask = self.kept.get(key)
+        if mask is None:
+            if len(self.kept) >= self.MAX_KEPT:
+                self.kept.clear()
+            mask = band_mask(torch.arange(n_q), torch.arange(k0 - q0, k0 - q0 + n_k), past, future,
+                             self.slopes).to(self.device)
+            self.kept[key] = mask
+        return mask
 
 
 def hide_keys(mask: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
@@ -145,7 +172,7 @@ class StreamingEncoder:
         self.model = model
         self.window = int(window_frames)
         self.caches = [None] * len(model.enc_layers)
-        self.slopes = model.attention_slopes()       # None without the relative bias
+        self.masks = StepMasks(model.attention_slopes(), next(model.parameters()).device)
         self.n = 0                                   # frames encoded so far
         # the keyword spotter's causal context, cached per layer (KeywordSpotter.step)
         self.spot_state = None
@@ -157,9 +184,7 @@ class StreamingEncoder:
         m = self.model
         C = speech.shape[0]
         past = 0 if self.caches[0] is None else self.caches[0][0].shape[2]
-        q_idx = torch.arange(self.n, self.n + C)
-        k_idx = torch.arange(self.n - past, self.n + C)
-        mask = band_mask(q_idx, k_idx, self.window - 1, 0, self.slopes).to(speech.device)
+        mask = self.masks(self.n, C, self.n - past, past + C, self.window - 1, 0)
         keyword_logits = None
         if self.spot_state is not None:
             keyword_logits, self.spot_state = m.spot_keywords_step(speech[None], self.spot_state)
@@ -188,6 +213,7 @@ class StreamingDecoder:
         self.memory = [None] * n
         self.memory_idx = torch.zeros(0, dtype=torch.long)
         self.slopes = model.attention_slopes()       # None without the relative bias
+        self.masks = StepMasks(self.slopes, next(model.parameters()).device)
         self.n_memory = 0                            # encoder states added so far
         self.n = 0                                   # poses decoded so far
 
@@ -213,29 +239,27 @@ class StreamingDecoder:
                 prev = torch.zeros_like(prev)
             is_start = torch.zeros(1, 1, dtype=torch.bool, device=device)
         x = m.embed_motion(prev, frames, is_start) + eta.reshape(1, 1, -1)
-        slopes = self.slopes
-        here = torch.tensor([p])
+        first_memory = int(self.memory_idx[0]) if len(self.memory_idx) else self.n_memory
         if self.kind == "streaming":
-            cross = band_mask(here, self.memory_idx, self.window - 1, self.lookahead, slopes)
+            cross = self.masks(p, 1, first_memory, len(self.memory_idx), self.window - 1, self.lookahead)
             keep_self = self.window - 1
         else:
-            cross = band_mask(here, self.memory_idx, None, None, slopes)
+            cross = self.masks(p, 1, first_memory, len(self.memory_idx), None, None)
             keep_self = None
-        cross = cross.to(device)
         self_mask = None                               # every cached pose is visible ...
-        if slopes is not None:                         # ... with its distance penalty
+        if self.slopes is not None:                    # ... with its distance penalty
             n_past = 0 if self.self_caches[0] is None else self.self_caches[0][0].shape[2]
-            self_mask = band_mask(here, torch.arange(p - n_past, p + 1), None, 0, slopes).to(device)
+            self_mask = self.masks(p, 1, p - n_past, n_past + 1, None, 0)
         for i, layer in enumerate(m.dec_layers):
             x, new_kv = layer(x, self_mask, self.memory[i], cross, past_kv=self.self_caches[i])
             self.self_caches[i] = _keep_last(_cat(self.self_caches[i], new_kv), keep_self)
         self.n += 1
         if self.kind == "streaming":                   # pose p+1 sees memory j > p+1-W
-            keep = self.memory_idx > (p + 1 - self.window)
-            if not bool(keep.all()):
-                keep_dev = keep.to(device)
-                self.memory = [(k[:, :, keep_dev], v[:, :, keep_dev]) for k, v in self.memory]
-                self.memory_idx = self.memory_idx[keep]
+            # memory_idx counts up by one, so the states to drop are a prefix: a slice, no copy
+            drop = int((self.memory_idx <= (p + 1 - self.window)).sum())
+            if drop:
+                self.memory = [(k[:, :, drop:], v[:, :, drop:]) for k, v in self.memory]
+                self.memory_idx = self.memory_idx[drop:]
         return m.pose_out(m.dec_norm(x))[0, 0]
 
 

@@ -6,7 +6,7 @@ import torch
 
 from bodyformer.model.bodyformer import BodyFormer, Frames
 from bodyformer.model.config import get_config
-from bodyformer.model.streaming import (StreamingEncoder, StreamingGenerator,
+from bodyformer.model.streaming import (StepMasks, StreamingEncoder, StreamingGenerator, band_mask,
                                         eta_draw_frames, eta_schedule, generate, sequence_masks)
 
 torch.set_num_threads(1)
@@ -66,6 +66,29 @@ def test_the_relative_bias_penalises_distance_inside_the_same_band():
     enc, _, _ = sequence_masks(10, "offline", 4, 1, valid, slopes=slopes)
     assert enc.shape == (1, 4, 10, 10) and torch.isinf(enc[0, :, 2, 6:]).all()
     assert torch.isfinite(enc[0, :, 8, 8]).all()                 # a padded frame still sees itself
+
+
+def test_a_streams_step_masks_are_the_band_masks_and_repeat_once_the_caches_are_full():
+    from bodyformer.model.bodyformer import relative_slopes
+    for slopes in (None, relative_slopes(4)):
+        masks = StepMasks(slopes)
+        for q0, n_q, k0, n_k, past, future in [(7, 1, 0, 8, 4, 0), (40, 3, 25, 18, 15, 2), (5, 1, 0, 9, None, None),
+                                               (300, 1, 285, 16, None, 0)]:
+            got = masks(q0, n_q, k0, n_k, past, future)
+            want = band_mask(torch.arange(q0, q0 + n_q), torch.arange(k0, k0 + n_k), past, future, slopes)
+            assert torch.equal(got, want)
+            assert masks(q0 + 1000, n_q, k0 + 1000, n_k, past, future) is got     # kept, not made again
+    # a stream past its window: the encoder and decoder ask for the same masks frame after frame
+    model = tiny_model(relative_bias=True)
+    gen = StreamingGenerator(model, lookahead_frames=2)
+    speech, modes, tprime = inputs(3 * W)
+    for t in range(3 * W):
+        gen.push(speech[t], modes[t], tprime[t])
+    kept_enc, kept_dec = len(gen.encoder.masks.kept), len(gen.decoder.masks.kept)
+    for t in range(W):
+        gen.push(speech[t], modes[t], tprime[t])
+    assert (len(gen.encoder.masks.kept), len(gen.decoder.masks.kept)) == (kept_enc, kept_dec)
+    assert kept_enc <= W + 1 and kept_dec <= 2 * (W + 3)
 
 
 def test_padded_keys_are_hidden_and_no_row_is_empty():
