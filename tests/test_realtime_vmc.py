@@ -9,7 +9,7 @@ from pythonosc.osc_message import OscMessage
 from bodyformer.model.errors import UserError
 from bodyformer.model.motion.rotations import quat_normalize
 from bodyformer.realtime.outputs.vmc import (GENERIC_REST_OFFSETS_M, HUMAN_BODY_BONES,
-                                             MAX_DATAGRAM_BYTES, VmcSender, frame_messages,
+                                             MAX_DATAGRAM_BYTES, VmcSender, frame_messages, osc_message,
                                              pack_datagrams, parse_host_port, to_unity_position,
                                              to_unity_quaternion)
 
@@ -100,6 +100,22 @@ def test_many_bones_split_into_bundles_under_the_limit():
     assert len(flat) == 53 and flat[-1] == "/VMC/Ext/T"
     bones_per_bundle = [sum(m.address.endswith("Bone/Pos") for m in _messages(d)) for d in dgrams]
     assert max(bones_per_bundle) in range(12, 16)
+
+
+def test_a_frames_bone_messages_are_the_generic_osc_encoding_byte_for_byte():
+    """frame_messages packs every bone at once; each message is what osc_message makes of it,
+    for random unit quaternions, unnormalised ones and a zero one (sent as it is)."""
+    rng = np.random.default_rng(3)
+    quats = np.concatenate([_random_quats(rng, len(BONES) - 2), [[0.0, 0.0, 0.0, 0.0], [1.0, 2.0, -2.0, 4.0]]])
+    msgs = frame_messages([0.1, 0.9, -0.2], quats, BONES, OFFSETS, 2.5)
+    assert len(msgs) == len(BONES) + 3
+    qu, pu = to_unity_quaternion(quats), to_unity_position(OFFSETS)
+    for i, name in enumerate(BONES):
+        q = qu[i] / (np.linalg.norm(qu[i]) or 1.0)
+        want = osc_message("/VMC/Ext/Bone/Pos", name, *(float(v) for v in pu[i]), *(float(v) for v in q))
+        assert msgs[1 + i] == want, name
+    last = OscMessage(msgs[len(BONES)])
+    assert last.params[0] == BONES[-1] and np.allclose(last.params[4:], [0.2, -0.4, 0.4, 0.8], atol=1e-7)
 
 
 def test_unity_conversion():

@@ -23,6 +23,7 @@ int32, float32, bundles with the "immediately" timetag); the tests decode it wit
 """
 from __future__ import annotations
 
+import functools
 import socket
 import struct
 from dataclasses import dataclass
@@ -121,6 +122,15 @@ def _bundle_size(message_sizes: Sequence[int]) -> int:
 
 
 # -- one frame -----------------------------------------------------------------------------------
+BONE_POS = "/VMC/Ext/Bone/Pos"
+
+
+@functools.lru_cache(maxsize=None)
+def _bone_prefix(name: str) -> bytes:
+    """A /VMC/Ext/Bone/Pos message up to its seven floats: address, type tags, the bone's name."""
+    return _osc_string(BONE_POS) + _osc_string(",s" + "f" * 7) + _osc_string(name)
+
+
 def frame_messages(root_m, bone_quats, bone_names: Sequence[str], rest_offsets_m, time_s: float,
                    ) -> list[bytes]:
     """The OSC messages of one frame (our convention in, Unity's on the wire)."""
@@ -132,10 +142,12 @@ def frame_messages(root_m, bone_quats, bone_names: Sequence[str], rest_offsets_m
                          f"{quats_u.shape} and {offsets_u.shape}")
     msgs = [osc_message("/VMC/Ext/Root/Pos", "root", *(float(v) for v in root_u),
                         0.0, 0.0, 0.0, 1.0)]
-    for name, pos, q in zip(bone_names, offsets_u, quats_u):
-        q = q / (np.linalg.norm(q) or 1.0)
-        msgs.append(osc_message("/VMC/Ext/Bone/Pos", name, *(float(v) for v in pos),
-                                *(float(v) for v in q)))
+    norms = np.linalg.norm(quats_u, axis=1, keepdims=True)
+    quats_u = quats_u / np.where(norms > 0, norms, 1.0)
+    # what osc_message(BONE_POS, name, 7 floats) encodes, all bones at once: float32 big-endian
+    # rows after each bone's fixed prefix (sent 60 times a second, from the playout thread)
+    rows = np.concatenate([offsets_u, quats_u], axis=1).astype(">f4")
+    msgs += [_bone_prefix(name) + row.tobytes() for name, row in zip(bone_names, rows)]
     msgs.append(osc_message("/VMC/Ext/OK", 1))
     msgs.append(osc_message("/VMC/Ext/T", float(time_s)))
     return msgs
