@@ -6,6 +6,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 BF=${BF:-.venv/bin/bodyformer}
+# one torch thread a run, as the bundled file was trained (two threads on a loaded machine were ten times slower)
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 MOCAP=${MOCAP:-../shared/data/bandai-namco}
 STEPS_SPEECH=${STEPS_SPEECH:-150}
 STEPS_MOTION=${STEPS_MOTION:-400}
