@@ -73,13 +73,24 @@ ASR_NICENESS = 10
 
 
 def _yield_the_cpu() -> None:
-    """Lower this process's priority before it starts any thread (Linux: threads inherit it)."""
+    """Lower this process's priority: the threads it has and those it starts later. On Linux a
+    niceness is a thread's own and new threads take their creator's, so the threads already running
+    (OpenBLAS starts its workers when numpy is imported, before this runs) are lowered one by one."""
     import os
 
     try:
-        os.nice(ASR_NICENESS)
+        niceness = os.nice(ASR_NICENESS)
     except (AttributeError, OSError):    # no nice() (Windows) or not allowed: run at the same priority
-        pass
+        return
+    try:
+        threads = [int(tid) for tid in os.listdir("/proc/self/task")]
+    except OSError:                      # no /proc (macOS): nice() there is the whole process's
+        return
+    for tid in threads:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, niceness)
+        except OSError:                  # the thread has ended meanwhile
+            pass
 
 
 def _child(name, vosk_model, whisper_model, pca_state, inbox, outbox, max_backlog_s):

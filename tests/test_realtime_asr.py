@@ -279,27 +279,37 @@ NICENESS_SCRIPT = '''
 import os
 import threading
 
+import numpy  # noqa: F401  (OpenBLAS starts its worker threads here, before the call below)
+
 from bodyformer.realtime.asr_process import ASR_NICENESS, _yield_the_cpu
 
+release = threading.Event()
+earlier = threading.Thread(target=release.wait)   # a thread that was running before the call
+earlier.start()
 before = os.nice(0)
 _yield_the_cpu()
 seen = {}
 t = threading.Thread(target=lambda: seen.update(thread=os.getpriority(os.PRIO_PROCESS, threading.get_native_id())))
 t.start()
 t.join()
-print(before, os.nice(0), seen["thread"], ASR_NICENESS)
+every = {os.getpriority(os.PRIO_PROCESS, int(tid)) for tid in os.listdir("/proc/self/task")}
+release.set()
+earlier.join()
+print(before, os.nice(0), seen["thread"], ASR_NICENESS, len(every), min(every))
 '''
 
 
 def test_the_recogniser_process_yields_the_cpu_to_the_pose_path_and_its_threads_too():
-    """_yield_the_cpu (first thing in the recogniser's process) lowers that process's priority, and the
-    threads it starts afterwards (Whisper's, pocketsphinx's) inherit it; the caller's own is untouched."""
+    """_yield_the_cpu (first thing in the recogniser's process) lowers that process's priority: the
+    threads already running (numpy's BLAS workers, started at import) and those it starts afterwards
+    (Whisper's, pocketsphinx's) all run at the lower priority; the caller's own is untouched."""
     import os
     import sys
 
     parent = os.nice(0)
     r = subprocess.run([sys.executable, "-c", NICENESS_SCRIPT], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    before, after, thread, step = map(int, r.stdout.split())
+    before, after, thread, step, kinds, lowest = map(int, r.stdout.split())
     assert before == parent and after == min(19, parent + step) and thread == after and step > 0
+    assert kinds == 1 and lowest == after, "a thread kept the higher priority"
     assert os.nice(0) == parent
