@@ -4,6 +4,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import shutil
 import socket
 import threading
 import time
@@ -159,8 +160,22 @@ class _Publisher:
 
 
 @pytest.fixture
-def server():
-    srv = WsServer("127.0.0.1", 0, hello=synthetic_hello(), evict_after_s=1.0, ping_interval_s=0.3)
+def viewer_dir(tmp_path):
+    """The viewer's folder as `make web` leaves it: the real page and scripts, and a stand-in module at
+    each library path, so these tests of the HTTP server do not depend on npm having run (the
+    browser test loads the real libraries)."""
+    web = tmp_path / "web"
+    shutil.copytree(STATIC_DIR, web, ignore=shutil.ignore_patterns("node_modules"))
+    for lib in VIEWER_LIBRARIES:
+        (web / lib).parent.mkdir(parents=True, exist_ok=True)
+        (web / lib).write_text("export {};\n")
+    return web
+
+
+@pytest.fixture
+def server(viewer_dir):
+    srv = WsServer("127.0.0.1", 0, hello=synthetic_hello(), evict_after_s=1.0, ping_interval_s=0.3,
+                   static_dir=viewer_dir)
     srv.start()
     yield srv
     srv.stop()
@@ -277,14 +292,28 @@ def test_static_files_are_served_and_traversal_refused(server):
 
     index = get("/")
     assert status(index) == 200 and b"text/html" in index and b"importmap" in index
-    if (STATIC_DIR / "node_modules" / "three").is_dir():
-        three = get("/node_modules/three/build/three.module.js")
-        assert status(three) == 200 and b"text/javascript" in three
+    three = get("/node_modules/three/build/three.module.js")
+    assert status(three) == 200 and b"text/javascript" in three
     for bad in ("/../realtime/outputs/ws.py", "/%2e%2e/%2e%2e/pyproject.toml", "/../../etc/passwd",
                 "//etc/passwd", "/package-lock.json/..%2f..%2f..%2fpyproject.toml"):
         response = get(bad)
         assert status(response) == 404, bad
         assert b"websockets" not in response and b"root:" not in response
+
+
+def test_without_the_viewer_libraries_every_name_of_the_page_says_why(viewer_dir):
+    shutil.rmtree(viewer_dir / "node_modules")                     # a checkout before `make web`
+    srv = WsServer("127.0.0.1", 0, hello=synthetic_hello(), static_dir=viewer_dir)
+    srv.start()
+    try:
+        assert "make web" in srv.describe_viewer()
+        for path in ("/", "/index.html", "/%69ndex.html", "/?token=x", "/index.html#top"):
+            page = exchange(srv.port, f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{srv.port}\r\n\r\n".encode())
+            assert status(page) == 404 and b"The viewer is not available" in page, path
+        script = exchange(srv.port, f"GET /js/stream.js HTTP/1.1\r\nHost: 127.0.0.1:{srv.port}\r\n\r\n".encode())
+        assert status(script) == 200                               # the rest of the folder is served
+    finally:
+        srv.stop()
 
 
 def test_without_the_viewer_files_the_page_says_why_and_the_stream_still_works(tmp_path):

@@ -298,6 +298,12 @@ def viewer_problem(static_dir: Path) -> str | None:
     return None
 
 
+def _names_the_viewer_page(url_path: str) -> bool:
+    """Whether a request's path asks for the viewer page ("/", "/index.html", "/%69ndex.html?x=1")."""
+    path = urllib.parse.unquote(url_path.split("?", 1)[0].split("#", 1)[0])
+    return path in ("/", "/" + VIEWER_PAGE)
+
+
 def resolve_static_path(static_dir: Path, url_path: str) -> Path | None:
     """The regular file below `static_dir` that a URL path names, or None if it may not be served."""
     path = urllib.parse.unquote(url_path.split("?", 1)[0].split("#", 1)[0])
@@ -530,11 +536,11 @@ class WsServer:
         from websockets.datastructures import Headers
         from websockets.http11 import Response
 
-        if self.viewer_problem is not None and url_path.split("?", 1)[0] in ("/", "/" + VIEWER_PAGE):
+        path = resolve_static_path(self.static_dir, url_path)
+        if self.viewer_problem is not None and _names_the_viewer_page(url_path):
             # the reason, with its file path, goes to the terminal only (describe_viewer), not to the network
             return connection.respond(404, "The viewer is not available in this install of BodyFormer Live "
                                            "(its terminal says why); the WebSocket pose stream is served here.\n")
-        path = resolve_static_path(self.static_dir, url_path)
         if path is None:
             return connection.respond(404, "Not found.\n")
         try:
