@@ -32,6 +32,28 @@ def test_a_finished_file_has_the_umask_mode_not_mkstemps_0600(tmp_path, umask_02
     assert _mode(tmp_path / "b.bin") == 0o600
 
 
+def test_a_file_written_over_keeps_its_mode_as_with_open(tmp_path, umask_022):
+    target = tmp_path / "private.txt"
+    target.write_text("old\n")
+    os.chmod(target, 0o600)
+    with atomic_output(target) as f:
+        f.write("new\n")
+    assert target.read_text() == "new\n" and _mode(target) == 0o600
+
+
+def test_a_filesystem_that_refuses_modes_still_gets_the_file(tmp_path, umask_022, monkeypatch):
+    import errno
+
+    def refuse(*args):                  # what vfat/exFAT mounts answer a chmod
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+    monkeypatch.setattr(os, "fchmod", refuse)
+    monkeypatch.setattr(os, "chmod", refuse)
+    with atomic_output(tmp_path / "usb.bvh") as f:
+        f.write("HIERARCHY\n")
+    assert (tmp_path / "usb.bvh").read_text() == "HIERARCHY\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["usb.bvh"]
+
+
 def test_an_error_while_writing_leaves_the_old_file_and_no_temporary(tmp_path, umask_022):
     target = tmp_path / "keep.txt"
     target.write_text("old\n")
