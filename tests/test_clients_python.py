@@ -6,7 +6,9 @@ switch to `bodyformer live`); VMC datagrams are built with python-osc, as a VMC 
 from __future__ import annotations
 
 import json
+import os
 import socket
+import stat
 import subprocess
 import sys
 import time
@@ -57,6 +59,11 @@ def test_subscriber_records_jsonl_and_a_bvh_that_reproduces_the_rotations(pose_s
     assert messages[0]["type"] == "hello"
     poses = [m for m in messages if m["type"] == "pose"]
     assert len(poses) == 30
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    assert stat.S_IMODE(bvh_path.stat().st_mode) == 0o666 & ~mask      # as open() makes it, not 0600
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rec.bvh", "rec.jsonl"]   # no temporary left
 
     bvh = read_bvh(bvh_path)
     joints = messages[0]["skeleton"]["joints"]

@@ -20,6 +20,7 @@ import json
 import math
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -92,10 +93,24 @@ class BvhWriter:
     def close(self) -> None:
         text = "\n".join(["HIERARCHY", *self.hierarchy(), "MOTION", f"Frames: {len(self.frames)}",
                           f"Frame Time: {1.0 / self.fps:.8f}", *self.frames]) + "\n"
-        tmp = self.path.with_name(f".{self.path.name}.tmp")    # open(): the umask's mode, unlike mkstemp's 0600
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, self.path)
+        # a temporary file of its own beside the target (two recorders never share one), renamed over it
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        try:
+            mask = os.umask(0o022)
+            os.umask(mask)
+            try:
+                os.fchmod(fd, 0o666 & ~mask)       # the mode open() gives, not mkstemp's 0600
+            except OSError:                        # a filesystem without modes (vfat)
+                pass
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            os.replace(tmp, self.path)
+        except BaseException:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+            raise
 
 
 def summary_line(msg: dict) -> str:
