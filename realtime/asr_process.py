@@ -96,7 +96,11 @@ def _yield_the_cpu() -> None:
 def _child(name, vosk_model, whisper_model, pca_state, inbox, outbox, max_backlog_s):
     import logging
     import os
+    import signal
 
+    # Ctrl-C reaches the whole process group: the parent stops this process with ("stop",) and
+    # collects its last words; a KeyboardInterrupt here would print a traceback and lose them
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _yield_the_cpu()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch

@@ -358,6 +358,7 @@ class Engine:
             playout.start()
         timeline = None  # (sample_index, capture_ns) of the newest chunk
         interrupted = False
+        at_once = False  # a KeyboardInterrupt (a second Ctrl-C) inside a step: its caches are not whole
         failure = None   # a UserError (the microphone went away): raised once everything is kept
         try:
             chunks = self._mic_chunks() if isinstance(self.source, MicSource) else iter(self.source)
@@ -381,7 +382,7 @@ class Engine:
                     interrupted = True
                     break
         except KeyboardInterrupt:
-            interrupted = True
+            interrupted = at_once = True
         except UserError as exc:
             failure = exc
             interrupted = True
@@ -391,16 +392,17 @@ class Engine:
         try:
             # the last poses first (the schedule is running), then the recogniser: words after
             # the end of the audio can change nothing
-            with self._cv:
-                # the stream's length is known before its last poses are made: the playout must
-                # not tick past it (a slow finish would send a held pose for a frame never made)
-                self._last_frame = self.pipeline.frames_at_finish() - 1
-                self._cv.notify_all()
-            t0 = time.perf_counter()
-            poses = self.pipeline.finish()
-            self.compute_s += time.perf_counter() - t0
-            if timeline is not None:
-                self._offer(poses, timeline)
+            if not at_once:
+                with self._cv:
+                    # the stream's length is known before its last poses are made: the playout must
+                    # not tick past it (a slow finish would send a held pose for a frame never made)
+                    self._last_frame = self.pipeline.frames_at_finish() - 1
+                    self._cv.notify_all()
+                t0 = time.perf_counter()
+                poses = self.pipeline.finish()
+                self.compute_s += time.perf_counter() - t0
+                if timeline is not None:
+                    self._offer(poses, timeline)
             with self._cv:
                 self._last_frame = self.frames_made - 1
                 self._cv.notify_all()
@@ -410,10 +412,11 @@ class Engine:
                 else:
                     self._word_queue.extend((w, w.features) for w in self.asr.stop())
                 self._take_words()
-            if playout is not None:
+            if playout is not None and failure is None and not at_once:
+                # the frames made are still to be sent and logged (a requested stop too): at most
+                # the delay, since the playout ends at the last frame made
                 deadline = time.monotonic() + 5.0 + self.opts.delay_ms / 1000
-                while playout.is_alive() and time.monotonic() < deadline and not interrupted \
-                        and not self._stop_requested.is_set():
+                while playout.is_alive() and time.monotonic() < deadline:
                     playout.join(0.1)
         except KeyboardInterrupt:
             pass
@@ -431,9 +434,17 @@ class Engine:
     stream_start_ns: int | None = None
 
     def request_stop(self) -> None:
-        """Stop as a clean end of input would (safe from a signal handler): every frame made is
-        recorded and logged, the files closed."""
+        """Stop as a clean end of input would (safe from a signal handler: SIGTERM, a first Ctrl-C):
+        every frame made is recorded, sent and logged, the files closed. A microphone that delivers
+        nothing ends its wait too."""
         self._stop_requested.set()
+        end = getattr(self.source, "end", None)
+        if end is not None:
+            end()
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop_requested.is_set()
 
     def _mic_chunks(self):
         """The microphone's chunks, sample indices continuous over reconnects. A lost microphone
@@ -577,7 +588,7 @@ class Engine:
             if next_stats is None or now >= next_stats:
                 next_stats = now + STATS_INTERVAL_NS
                 self._publish_stats()
-            if last is not None and self._sent_through["ws"] >= last and self._sent_through["vmc"] >= last - 1:
+            if last is not None and self._sent_through["ws"] >= last and self._sent_through["vmc"] >= last:
                 self._publish_stats()
                 return
 

@@ -115,6 +115,20 @@ def options_from_args(args) -> LiveOptions:
         quiet=args.quiet, motion_stats=args.stats)
 
 
+def stop_handler(engine, quiet: bool = False):
+    """The signal handler of a run: SIGTERM or a first Ctrl-C asks the engine to stop between two
+    chunks, as the end of a file would (every frame made is recorded, sent and logged); a second
+    Ctrl-C stops at once. A KeyboardInterrupt raised inside a model step would leave its caches
+    half-updated, so only the second one is raised."""
+    def handle(signum, frame):
+        if signum == signal.SIGINT and engine.stop_requested:
+            raise KeyboardInterrupt
+        if signum == signal.SIGINT and not quiet:
+            print_err("stopping (Ctrl-C again stops at once) ...")
+        engine.request_stop()
+    return handle
+
+
 def run_engine(opts: LiveOptions, summary_json=None) -> dict:
     if opts.token is None:     # a server reachable from the network never runs without a token
         opts.token = access_token(opts.ws, None)
@@ -137,16 +151,17 @@ def run_engine(opts: LiveOptions, summary_json=None) -> dict:
         src = "microphone" if opts.input == "mic" else opts.input
         print_err(f"listening to {src} (lookahead {opts.lookahead_ms} ms, delay {opts.delay_ms} ms); "
                   "Ctrl-C stops")
-    previous = None
-    try:   # SIGTERM (service managers, `kill`) stops like the end of input: every frame kept
-        previous = signal.signal(signal.SIGTERM, lambda signum, frame: engine.request_stop())
+    previous = {}
+    try:   # SIGTERM (service managers, `kill`) and a first Ctrl-C stop like the end of input
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            previous[signum] = signal.signal(signum, stop_handler(engine, quiet=opts.quiet))
     except ValueError:  # not the main thread: no handler
         pass
     try:
         summary = engine.run()
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
     if summary_json:
         from bodyformer.realtime.engine import write_json_atomic
         write_json_atomic(summary_json, summary)

@@ -353,6 +353,11 @@ class MicSource:
             if chunk is not None:
                 yield chunk
 
+    def end(self) -> None:
+        """End the iteration at its next wait, with or without audio (safe from a signal handler);
+        stop() still closes the stream."""
+        self._stop.set()
+
     def stop(self) -> None:
         self._stop.set()
         if self._stream is not None:

@@ -126,6 +126,7 @@ def test_kill_9_leaves_a_valid_recording_and_sigterm_keeps_every_frame_while_vmc
     assert np.abs(rec.motion[:partial.num_frames] - partial.motion).max() <= 1e-4
     log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert [r["frame"] for r in log] == list(range(len(log))) and len(log) >= 50
+    assert len(log) == summary["frames"], "a clean stop must send and log every frame made"
 
     stats = [m for m in messages if m["type"] == "stats"]
     errors = [m["vmc_send_errors"] for m in stats]
@@ -137,6 +138,45 @@ def test_kill_9_leaves_a_valid_recording_and_sigterm_keeps_every_frame_while_vmc
     assert summary["vmc"]["sent"] >= 3 * (len(log) - 2)
     frames = [m["frame"] for m in messages if m["type"] == "pose"]
     assert frames == list(range(frames[0], frames[0] + len(frames))), "poses skipped or out of order"
+
+
+def test_ctrl_c_stops_like_the_end_of_the_file_and_a_second_one_at_once(tiny_dataset, tiny_checkpoint,
+                                                                          tmp_path):
+    """Ctrl-C goes to the terminal's whole process group, the recogniser's process included. The
+    first stops the run between two chunks, as SIGTERM does: every frame made is recorded and
+    logged, the summary printed, exit 0, and no traceback from either process. A second one stops
+    at once, and the recording still reads back."""
+    wav = tiny_dataset / "wav" / "clip01.wav"
+    common = ["--input", wav, "--checkpoint", tiny_checkpoint, "--asr", "pocketsphinx", "--seed", 5,
+              "--no-ws", "--no-vmc"]
+
+    def run_and_interrupt(name, presses):
+        rec, log = tmp_path / f"{name}.bvh", tmp_path / f"{name}.jsonl"
+        proc = live([*common, "--record", rec, "--log", log, "--summary-json", tmp_path / f"{name}.json"],
+                    start_new_session=True)            # its own group, as a terminal's job is
+        try:
+            assert wait_for(lambda: counted_frames(rec) >= 30, proc=proc), "no frame reached the disk"
+            for _ in range(presses):
+                os.killpg(proc.pid, signal.SIGINT)
+                time.sleep(0.02)
+            out, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+        return proc.returncode, out, err, rec, log, tmp_path / f"{name}.json"
+
+    code, out, err, rec, log, summary_path = run_and_interrupt("once", 1)
+    assert code == 0 and "Traceback" not in err, err
+    assert "stopping (Ctrl-C again stops at once)" in err and "frames:" in out
+    summary = json.loads(summary_path.read_text())
+    logged = [json.loads(line)["frame"] for line in log.read_text().splitlines()]
+    assert 30 <= summary["frames"] < 160, "Ctrl-C did not stop the run early"
+    assert read_bvh(rec).num_frames == summary["frames"] == len(logged)
+    assert logged == list(range(summary["frames"]))
+
+    code, out, err, rec, log, summary_path = run_and_interrupt("twice", 2)
+    assert code == 0 and "Traceback" not in err, err
+    assert 30 <= read_bvh(rec).num_frames < 160                # stopped at once, the file whole
 
 
 # ---------------------------------------------------------------- the ASR fails for a while

@@ -375,12 +375,21 @@ class BvhStreamWriter:
             self._write_count(self.frames_written)
 
     def _write_count(self, n: int) -> None:
-        end = self._file.tell()
-        self._file.seek(self._count_offset)
-        self._file.write(str(n).ljust(FRAMES_FIELD_WIDTH).encode("ascii"))
+        field = str(n).ljust(FRAMES_FIELD_WIDTH).encode("ascii")
         self._file.flush()
+        if hasattr(os, "pwrite"):
+            # written at its offset without moving the file's position: an exception between two
+            # steps (Ctrl-C) cannot leave the position in the header for the next rows
+            os.pwrite(self._file.fileno(), field, self._count_offset)
+        else:
+            end = self._file.tell()
+            try:
+                self._file.seek(self._count_offset)
+                self._file.write(field)
+                self._file.flush()
+            finally:
+                self._file.seek(end)
         os.fsync(self._file.fileno())
-        self._file.seek(end)
 
     def close(self) -> None:
         if not self._file.closed:
