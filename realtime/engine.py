@@ -354,7 +354,7 @@ class Engine:
         self._wait_for_recogniser()
         playout = None
         if not self.opts.fast:
-            playout = threading.Thread(target=self._playout_loop, name="playout", daemon=True)
+            playout = threading.Thread(target=self._playout_until_failure, name="playout", daemon=True)
             playout.start()
         timeline = None  # (sample_index, capture_ns) of the newest chunk
         interrupted = False
@@ -427,6 +427,7 @@ class Engine:
             if playout is not None:
                 playout.join(2.0)
             self.close()
+        failure = failure or self._output_failure
         if failure is not None:
             raise failure
         return self.summary()
@@ -545,7 +546,12 @@ class Engine:
                 self.speed_meter.add(clip.positions_m()[0], pf.mode)
             pose = HumanoidPose(pf.frame, int(pts_ns), root, quats, modes[pf.mode])
             if self.recorder is not None:
-                self.recorder.write_frame(self.outputs.decoder.bvh_channels(clip)[0])
+                try:
+                    self.recorder.write_frame(self.outputs.decoder.bvh_channels(clip)[0])
+                except UserError as exc:   # its disk is full: the run stops, the file keeps what it has
+                    self._output_failure = exc
+                    self._close_quietly("recorder", forget=True)
+                    self.request_stop()
             self.frames_made = pf.frame + 1
             if self.opts.fast:
                 now = self.clock.now_ns()
@@ -559,6 +565,17 @@ class Engine:
                 self._cv.notify_all()
 
     # ---------------------------------------------------------------- playout
+    _output_failure = None   # a UserError of the playout thread (the log's disk is full)
+
+    def _playout_until_failure(self) -> None:
+        """The playout thread: an output that cannot be written stops the run, as a lost
+        microphone does (what was written is kept), and the main thread raises it at the end."""
+        try:
+            self._playout_loop()
+        except UserError as exc:
+            self._output_failure = exc
+            self.request_stop()
+
     def _playout_loop(self) -> None:
         next_stats = None
         while not self._stop.is_set():
@@ -635,18 +652,28 @@ class Engine:
         if getattr(self, "_closed", False):
             return
         self._closed = True
-        if self.log is not None:
-            while self._pending_log and self._pending_log[0][0] < self.frames_made:
-                self.log.write_frame(*self._pending_log.popleft())
+        if self.log is not None and self._output_failure is None:
+            try:
+                while self._pending_log and self._pending_log[0][0] < self.frames_made:
+                    self.log.write_frame(*self._pending_log.popleft())
+            except UserError as exc:
+                self._output_failure = exc
         for name in ("recorder", "log", "vmc"):
-            part = getattr(self, name)
-            if part is not None:
-                try:
-                    part.close()
-                except Exception:  # noqa: BLE001 - closing must not hide the run's result
-                    pass
+            self._close_quietly(name)
         if self.ws is not None:
             self.ws.stop()
+
+    def _close_quietly(self, name: str, forget: bool = False) -> None:
+        """Close one output (recorder, log, vmc); closing must not hide the run's result. `forget`:
+        no more frames go to it (it failed), and the summary does not name it."""
+        part = getattr(self, name)
+        if forget:
+            setattr(self, name, None)
+        if part is not None:
+            try:
+                part.close()
+            except Exception:  # noqa: BLE001
+                pass
 
     def summary(self) -> dict:
         from bodyformer.realtime.process_stats import rss_peak_mb

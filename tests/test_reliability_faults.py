@@ -179,6 +179,29 @@ def test_ctrl_c_stops_like_the_end_of_the_file_and_a_second_one_at_once(tiny_dat
     assert 30 <= read_bvh(rec).num_frames < 160                # stopped at once, the file whole
 
 
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs Linux's /dev/full (every write: no space)")
+def test_a_full_disk_stops_the_run_in_one_sentence_and_keeps_the_recording(tiny_dataset, tiny_checkpoint,
+                                                                           tmp_path):
+    """The log's disk full mid-run (its writes come from the playout thread): the run stops, one
+    sentence, exit 2, and the BVH recording reads back; a recording that cannot be started is one
+    sentence too. Before, the playout thread died with a traceback and the run went on, its avatar
+    frozen, and reported success."""
+    wav = tiny_dataset / "wav" / "clip01.wav"
+    common = ["--input", wav, "--checkpoint", tiny_checkpoint, "--asr", "none", "--no-ws", "--no-vmc"]
+    rec = tmp_path / "kept.bvh"
+    r = subprocess.run([str(BIN), "live", *map(str, common), "--log", "/dev/full", "--record", str(rec)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "/dev/full: cannot write the log any more (No space left on device)" in r.stderr
+    full_length = len(read_wav(wav)[0]) // 800
+    assert 0 < read_bvh(rec).num_frames < full_length, "the run did not stop, or lost its recording"
+
+    r = subprocess.run([str(BIN), "live", *map(str, common), "--record", "/dev/full"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert "/dev/full: cannot be written (No space left on device)" in r.stderr
+
+
 # ---------------------------------------------------------------- the ASR fails for a while
 
 class FlakyAsr:

@@ -352,8 +352,15 @@ class BvhStreamWriter:
             self._file = open(self.path, "wb")
         except OSError as exc:
             raise FormatError(self.path, f"cannot be written ({exc.strerror}); check the folder") from None
-        self._file.write(head.encode("utf-8"))
-        self._write_count(0)
+        try:
+            self._file.write(head.encode("utf-8"))
+            self._write_count(0)
+        except OSError as exc:       # a full disk
+            try:
+                self._file.close()
+            except OSError:
+                pass
+            raise FormatError(self.path, f"cannot be written ({exc.strerror}); check the disk") from None
 
     def write_frame(self, channels) -> None:
         """Queue one frame of channel values (file units, degrees), in the header's order."""
@@ -367,12 +374,16 @@ class BvhStreamWriter:
         if self._file.closed:
             return
         if self._pending:
-            self._file.write("".join(self._pending).encode("utf-8"))
-            self._file.flush()
-            os.fsync(self._file.fileno())
-            self.frames_written += len(self._pending)
-            self._pending.clear()
-            self._write_count(self.frames_written)
+            try:
+                self._file.write("".join(self._pending).encode("utf-8"))
+                self._file.flush()
+                os.fsync(self._file.fileno())
+                self.frames_written += len(self._pending)
+                self._pending.clear()
+                self._write_count(self.frames_written)
+            except OSError as exc:   # a full disk: the count still covers every whole row before
+                raise FormatError(self.path, f"cannot be written any more ({exc.strerror}); "
+                                  f"it keeps its first {self.frames_written} frames") from None
 
     def _write_count(self, n: int) -> None:
         field = str(n).ljust(FRAMES_FIELD_WIDTH).encode("ascii")
@@ -393,8 +404,13 @@ class BvhStreamWriter:
 
     def close(self) -> None:
         if not self._file.closed:
-            self.flush()
-            self._file.close()
+            try:
+                self.flush()
+            finally:
+                try:
+                    self._file.close()
+                except OSError:      # its buffer could not be written either: flush() said so
+                    pass
 
     def __enter__(self) -> "BvhStreamWriter":
         return self

@@ -49,7 +49,11 @@ class JsonlLog:
 
     def write(self, record: dict) -> None:
         line = json.dumps(record, separators=(",", ":"), default=_plain) + "\n"
-        os.write(self._fd, line.encode("utf-8"))
+        try:
+            os.write(self._fd, line.encode("utf-8"))
+        except OSError as exc:      # a full disk: the lines before are whole
+            raise UserError(f"{self.path}: cannot write the log any more ({exc.strerror}); it keeps "
+                            f"its first {self.lines} lines.") from None
         self.lines += 1
 
     def write_frame(self, frame: int, pts_ns: int, sent_ns: int, mode: str = "NS",
