@@ -25,10 +25,12 @@ its own optimizer; GPE start offset drawn per sequence in [0, 2^20) (Decision 3)
 default to the paper's (1e-4 pre-training, 1e-5 cross-modal); --lr sets all stages.
 An epoch is one pass over the stage's crops (windows of --seq-frames, hop half of that, jittered).
 
-Outputs in RUN: metrics.jsonl (one JSON object per logged step), loss.png (loss curves, one panel
-per stage), last.pt (checkpoint + resume state, written every --save-every steps and at each stage's
-end), model.pt (the final checkpoint, no optimizer state). Running again with the same RUN resumes
-from last.pt: each stage continues until it has done its target number of steps.
+Outputs in RUN: metrics.jsonl (one JSON object per logged step; a fresh start empties it, a resume
+drops the rows logged after last.pt), loss.png (loss curves, one panel per stage), last.pt
+(checkpoint + resume state, written every --save-every steps and at each stage's end), model.pt
+(the final checkpoint, no optimizer state). Running again with the same RUN resumes from last.pt
+(with its masks, and its flags where they shape the optimizer): each stage continues until it has
+done its target number of steps.
 Under torchrun (WORLD_SIZE > 1) it trains with DistributedDataParallel; only rank 0 writes.
 
 The training cache it reads is model/data/cache.py's (`bodyformer prepare` writes it); the crops it
@@ -376,6 +378,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--dropout is a rate: give a value from 0 up to (not including) 1, got {args.dropout:g}.")
     if args.lr is not None and not args.lr > 0:
         raise UserError(f"--lr must be more than 0, got {args.lr:g}.")
+    for flag in ("log_every", "save_every"):
+        if int(getattr(args, flag)) < 1:
+            raise UserError(f"--{flag.replace('_', '-')} is a number of steps: give 1 or more, "
+                            f"got {getattr(args, flag)}.")
     if not 0.0 <= float(getattr(args, "audio_dropout", 0.0)) <= 1.0:
         raise UserError("--audio-dropout is a share of the crops: give a value from 0 to 1.")
     if not 0.0 <= float(getattr(args, "word_dropout", 0.0)) <= 1.0:
@@ -450,10 +456,12 @@ def run(args: argparse.Namespace) -> int:
         model.cfg = cfg
     model.to(device)
     progress = dict(resume.get("progress", {}))
+    if dist_info.main:
+        _trim_metrics(out / "metrics.jsonl", progress)
     started = time.time()
     for stage in stages:
-        _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress, resume)
-        resume = {}
+        _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress,
+                     resume if resume.get("stage") == stage else {})
     if dist_info.main:
         from bodyformer.model.checkpoint import save_checkpoint
         trained = _trained_info(args, progress, device, time.time() - started, data.speech_view)
@@ -512,16 +520,39 @@ def _with_keyword_spotter(model, cfg, data: TrainingData, where, seed: int = 0, 
 
 def _run_mask(args, last: Path) -> str | None:
     """The masks this run trains with: --mask, else those of the checkpoint it resumes or starts
-    from (so that fine-tuning an offline model reads the offline word view without being told)."""
-    if args.mask:
-        return args.mask
+    from (so that fine-tuning an offline model reads the offline word view without being told).
+    A resume keeps its checkpoint's masks: another --mask there is an error."""
     resumed = last.exists() and not args.no_resume
+    if args.mask and not resumed:
+        return args.mask
     source = last if resumed else Path(args.init) if getattr(args, "init", None) else None
     if source is None:
         return None
     from bodyformer.model.checkpoint import read_checkpoint_dict
     config = read_checkpoint_dict(source).get("config")
-    return config.get("mask") if isinstance(config, dict) else None
+    saved = config.get("mask") if isinstance(config, dict) else None
+    if args.mask and saved is not None and args.mask != saved:
+        raise UserError(f"{last} was trained with the {saved} mask; resume it with --mask {saved} (or no "
+                        f"--mask), or start afresh with --no-resume.")
+    return args.mask or saved
+
+
+def _trim_metrics(path: Path, progress: dict) -> None:
+    """metrics.jsonl as this run continues it: a fresh start (no progress) empties it; a resume drops
+    the rows logged after the checkpoint it resumes (step beyond its stage's saved progress)."""
+    if not path.exists():
+        return
+    kept = [line for line in path.read_text().splitlines() if _metrics_row_kept(line, progress)]
+    with atomic_output(path, "w") as f:
+        f.write("".join(line + "\n" for line in kept))
+
+
+def _metrics_row_kept(line: str, progress: dict) -> bool:
+    try:
+        row = json.loads(line)
+        return int(row["step"]) <= int(progress.get(row["stage"], 0))
+    except (ValueError, TypeError, KeyError):
+        return False
 
 
 def _trained_info(args, progress, device, seconds, speech_view: str = "live") -> dict:
@@ -617,7 +648,12 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
                                          device_ids=[device.index] if device.type == "cuda" else None)
     opt = torch.optim.AdamW(_param_groups(model, WEIGHT_DECAY), lr=base_lr, betas=BETAS)
     if resume.get("stage") == stage and resume.get("optimizer") is not None:
-        opt.load_state_dict(resume["optimizer"])
+        try:
+            opt.load_state_dict(resume["optimizer"])
+        except ValueError:
+            raise UserError(f"{out / 'last.pt'} holds an optimizer for other parameters than this run's (a flag "
+                            f"such as --keyword-weight changed them); resume with the original flags or start "
+                            f"afresh with --no-resume.") from None
     gen = torch.Generator().manual_seed(hash((args.seed, STAGES.index(stage), done, dist_info.rank)) % 2**63)
     model.train()
     bar = tqdm(total=total, initial=done, desc=stage, disable=not dist_info.main, file=sys.stderr,

@@ -119,12 +119,23 @@ def test_bad_caches_are_user_errors(tmp_path):
         with pytest.raises(UserError, match="must be >= 0"):
             train_mod.run(make_args(tmp_path / "c", tmp_path / "run", steps=1, **{flag: -1.0}))
     for flags, match in (({"steps": 0}, "--steps"), ({"epochs": 0.0}, "--epochs"),
-                         ({"steps": 1, "lr": -1e-4}, "--lr")):
+                         ({"steps": 1, "lr": -1e-4}, "--lr"),
+                         ({"steps": 1, "log_every": 0}, "--log-every"), ({"steps": 1, "save_every": 0}, "--save-every"),
+                         ({"steps": 1, "log_every": -2}, "--log-every"), ({"steps": 1, "save_every": -1}, "--save-every")):
         with pytest.raises(UserError, match=match):
             train_mod.run(make_args(tmp_path / "c", tmp_path / "run", **flags))
     (tmp_path / "c" / "meta.json").write_text("{broken")
     with pytest.raises(UserError, match="cannot read"):
         TrainingData.load(tmp_path / "c")
+
+
+def test_a_truncated_or_damaged_cache_is_a_one_line_error_saying_to_prepare_again(cache):
+    raw = (cache / "data.npz").read_bytes()
+    for damaged in (raw[: len(raw) // 2], raw[:-30], raw[:4000] + bytes(200) + raw[4200:]):
+        (cache / "data.npz").write_bytes(damaged)
+        with pytest.raises(UserError, match=r"data\.npz.*bodyformer prepare") as err:
+            TrainingData.load(cache)
+        assert "\n" not in str(err.value)
 
 
 def test_a_short_training_run_lowers_the_loss(cache, tiny_config, tmp_path):
@@ -165,6 +176,8 @@ def test_train_all_stages_end_to_end_with_log_plot_checkpoint_and_resume(cache, 
         ("crossmodal", 6), ("crossmodal", 8)]
     last = load_checkpoint(run / "last.pt")
     assert last.extra["resume"]["progress"]["crossmodal"] == 8
+    # the cross-modal AdamW state saved at its step 4 was restored, not begun afresh, after two other stages
+    assert {int(st["step"]) for st in last.extra["resume"]["optimizer"]["state"].values()} == {8}
     # a bad flag value is one sentence, exit 2
     assert main(["train", "--data", str(tmp_path / "none"), "--out", str(run)]) == 2
 
@@ -657,3 +670,51 @@ def test_dropout_of_a_fine_tune_reaches_every_layer_and_the_saved_config(cache, 
     with pytest.raises(UserError, match="--dropout"):
         train_mod.run(make_args(cache, tmp_path / "bad", config=tiny_config, stage="crossmodal", steps=1,
                                 batch_size=4, seq_frames=32, device="cpu", dropout=1.0))
+
+
+def _crossmodal(cache, run, tiny_config, **kw):
+    return make_args(cache, run, config=tiny_config, stage="crossmodal", batch_size=4, seq_frames=32,
+                     device="cpu", **kw)
+
+
+def test_a_resume_keeps_the_checkpoints_mask_and_refuses_another(cache, tiny_config, tmp_path):
+    """--mask on a resume would change the word view read but not the model's masks (its config is
+    the checkpoint's): another mask than the checkpoint's is a one-line error; the same one resumes."""
+    run = tmp_path / "run"
+    assert train_mod.run(_crossmodal(cache, run, tiny_config, steps=2)) == 0
+    with pytest.raises(UserError, match="--no-resume"):
+        train_mod.run(_crossmodal(cache, run, tiny_config, steps=3, mask="offline"))
+    assert train_mod.run(_crossmodal(cache, run, tiny_config, steps=3, mask="streaming")) == 0
+    assert load_checkpoint(run / "model.pt").config.mask == "streaming"
+    assert train_mod.run(_crossmodal(cache, run, tiny_config, steps=1, mask="offline", no_resume=True)) == 0
+    assert load_checkpoint(run / "model.pt").config.mask == "offline"
+
+
+def test_metrics_hold_one_run_once_after_a_fresh_start_or_a_resume(cache, tiny_config, tmp_path):
+    """A fresh start (--no-resume) empties metrics.jsonl; a resume drops the rows logged after the
+    checkpoint it resumes (an interrupted run logged them, and they are trained again)."""
+    import shutil
+    run = tmp_path / "run"
+    assert train_mod.run(_crossmodal(cache, run, tiny_config, steps=2, log_every=1)) == 0
+    shutil.copy(run / "last.pt", tmp_path / "at2.pt")
+    assert train_mod.run(_crossmodal(cache, run, tiny_config, steps=4, log_every=1)) == 0
+    assert [r["step"] for r in read_metrics(run)] == [1, 2, 3, 4]
+    shutil.copy(tmp_path / "at2.pt", run / "last.pt")   # as if killed after logging steps 3-4, before saving
+    assert train_mod.run(_crossmodal(cache, run, tiny_config, steps=4, log_every=1)) == 0
+    assert [r["step"] for r in read_metrics(run)] == [1, 2, 3, 4]
+    assert train_mod.run(_crossmodal(cache, run, tiny_config, steps=2, log_every=1, no_resume=True)) == 0
+    assert [r["step"] for r in read_metrics(run)] == [1, 2]
+
+
+def test_a_resume_whose_flags_change_the_optimizers_parameters_is_a_one_line_error(tiny_config, tmp_path):
+    """Adding --keyword-weight on a resume adds a spotter, so the saved AdamW groups no longer fit."""
+    data = synthetic_data(n_clips=3)
+    for c in data.clips:
+        c["keyword"] = (c["speech"][:, 1] > np.median(c["speech"][:, 1])).astype(np.int64)
+    data.keyword_classes = ["bow"]
+    cache = tmp_path / "cache"
+    data.save(cache)
+    run = tmp_path / "run"
+    assert train_mod.run(_crossmodal(cache, run, tiny_config, steps=1)) == 0
+    with pytest.raises(UserError, match="original flags"):
+        train_mod.run(_crossmodal(cache, run, tiny_config, steps=2, keyword_weight=1.0))
