@@ -35,6 +35,26 @@ def test_layout_detection(tiny, tmp_path):
         list_clips(trinity)       # no clips
 
 
+def test_a_manifest_names_the_clips_and_others_beside_it_are_no_data(tmp_path):
+    """A rebuild with fewer clips into the same folder left the old ones there, and they became
+    training data: where manifest.json lists clips, a clip it does not list is not one."""
+    ds = tmp_path / "ds"
+    for sub in ("wav", "bvh", "tsv"):
+        (ds / sub).mkdir(parents=True)
+    for n in ("train_0000", "test_0001", "test_0003", "validation_0005", "train_0011"):
+        (ds / "wav" / f"{n}.wav").write_bytes(b"")
+        (ds / "bvh" / f"{n}.bvh").write_text("")
+    assert {c.split for c in list_clips(ds)} == {"train"}                     # no manifest: all train
+    (ds / "manifest.json").write_text(json.dumps({"format": "other"}))      # a manifest without clips
+    assert len(list_clips(ds)) == 5
+    (ds / "manifest.json").write_text(json.dumps({"clips": [{"name": "train_0000", "split": "train"},
+                                                            {"name": "test_0001", "split": "test"}]}))
+    assert [(c.name, c.split) for c in list_clips(ds)] == [("test_0001", "test"), ("train_0000", "train")]
+    assert [c.name for c in list_clips(ds, "train")] == ["train_0000"]
+    with pytest.raises(UserError, match="3 that its manifest.json does not list"):
+        list_clips(ds, "validation")
+
+
 def test_prepare_builds_training_arrays_and_caches(tiny, tmp_path):
     cache = tmp_path / "cache"
     summary = prepare(tiny, cache, progress=False)
@@ -75,6 +95,18 @@ def test_prepare_builds_training_arrays_and_caches(tiny, tmp_path):
 
     again = prepare(tiny, cache, progress=False)
     assert again["recomputed"] == 0            # second run comes from the cache
+
+    # a truncated or damaged per-clip cache file is a stale cache: computed again, not a traceback
+    before = {k: v.copy() for k, v in np.load(cache / "data.npz").items()}
+    clip_files = sorted((cache / "clips").glob("*.npz"))
+    for path, damage in zip(clip_files, (lambda b: b[: len(b) // 2], lambda b: b[:2000] + bytes(100) + b[2100:])):
+        path.write_bytes(damage(path.read_bytes()))
+    third = prepare(tiny, cache, progress=False)
+    assert third["recomputed"] == 2
+    with np.load(cache / "data.npz") as z:
+        assert set(z.files) == set(before)
+        for k in before:
+            np.testing.assert_array_equal(z[k], before[k])
 
 
 def test_lexicon_frames_mark_the_semantics_window_around_lexicon_onsets():

@@ -24,6 +24,7 @@
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -112,6 +113,9 @@ class TrainingData:
             raise UserError(f"{npz_path} lacks the array {exc}; rebuild the cache.") from None
         except (OSError, ValueError) as exc:
             raise UserError(f"{npz_path} cannot be read ({exc}); rebuild the cache.") from None
+        except (zipfile.BadZipFile, EOFError) as exc:      # a truncated or damaged file
+            raise UserError(f"{npz_path} is damaged or truncated ({exc or type(exc).__name__}); run "
+                            f"`bodyformer prepare` again to rebuild it.") from None
         if speech_view == "offline" and not any(k.endswith("_speech_offline") for k in files):
             speech_view = "live"                  # a cache without the offline view: what was read
         data = cls(clips=clips, pca=pca, skeleton=meta.get("skeleton") or {}, speech_view=speech_view,

@@ -34,6 +34,7 @@ meta["skeleton"] is Skeleton.to_dict() plus "predicted_joints", "units_m" and "t
 from __future__ import annotations
 
 import hashlib
+import zipfile
 import zlib
 import json
 import sys
@@ -272,8 +273,8 @@ def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_
                 with np.load(path) as z:
                     if str(z["fingerprint"]) == key:
                         arrays = {k: z[k] for k in z.files if k != "fingerprint"}
-            except (OSError, ValueError, KeyError):
-                arrays = None
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+                arrays = None                       # unreadable (e.g. truncated): a stale cache
         if arrays is None:
             arrays = compute_clip(clip, tools, units_m)
             _atomic_savez(path, fingerprint=np.array(key), **arrays)
