@@ -241,6 +241,25 @@ def test_a_take_does_not_depend_on_how_many_and_a_rebuild_leaves_no_stale_takes(
     assert _manifest(out)["test_takes"] == 1
 
 
+def test_a_rebuild_with_fewer_clips_leaves_no_clips_of_the_earlier_build(corpora, tmp_path):
+    """The earlier build's wav/bvh/tsv clips stayed beside the new ones and were read as training
+    data (old test clips among them): the build removes the clips it does not make."""
+    import shutil
+
+    from bodyformer.model.data.layouts import list_clips
+
+    out = tmp_path / "again"
+    shutil.copytree(corpora["a"], out)                  # three clips of seed 5
+    rc = main(["corpus", "build", "--mocap", str(MOCAP), "--out", str(out), "--seed", "6", "--clips", "1",
+               "--max-mocap", "24", "--clip-seconds", "12", "16", "--takes", "0"])
+    assert rc == 0
+    names = [c["name"] for c in _manifest(out)["clips"]]
+    assert len(names) == 1
+    for sub in ("wav", "bvh", "tsv"):
+        assert sorted(p.stem for p in (out / sub).iterdir()) == names, sub
+    assert [c.name for c in list_clips(out)] == names
+
+
 def test_speaking_modes_all_occur(corpora):
     clips = _manifest(corpora["a"])["clips"] + _manifest(corpora["c"])["clips"]
     assert {s["mode"] for c in clips for s in c["sentences"]} == {"SS", "LS"}
@@ -288,3 +307,53 @@ def test_bad_mocap_folders_are_user_errors(tmp_path, capsys):
     assert main(["corpus", "build", "--mocap", str(tmp_path / "empty"), "--out", str(tmp_path / "o"),
                  "--takes", "-1"]) == 2
     assert "--takes must be between 0 and 20" in capsys.readouterr().err
+
+
+def test_malformed_mocap_files_are_format_errors_naming_the_file_and_line(tmp_path, capsys):
+    from bodyformer.model.corpus.mocap import load_clip
+    from bodyformer.model.errors import FormatError
+
+    source = sorted(MOCAP.rglob("*.bvh"))[0]
+    text = source.read_text()
+    lines = text.split("\n")
+    motion = lines.index("MOTION")
+    offset = next(i for i, line in enumerate(lines) if line.strip().startswith("OFFSET") and i > 3)
+    first_row = lines[motion + 3].split()
+
+    def with_line(k, new):
+        return "\n".join(lines[:k] + [new] + lines[k + 1:])
+
+    cases = {
+        "value": (with_line(motion + 3, " ".join(first_row[:4] + ["abc"] + first_row[5:])), motion + 4),
+        "frame_time": (with_line(motion + 2, "Frame Time: 0"), motion + 3),
+        "offset": (with_line(offset, "  OFFSET 0 x 0"), offset + 1),
+        "nan": (with_line(motion + 4, lines[motion + 4].replace(lines[motion + 4].split()[0], "nan", 1)), motion + 5),
+    }
+    for name, (body, line) in cases.items():
+        path = tmp_path / "bad" / f"{name}.bvh"
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(body)
+        with pytest.raises(FormatError, match=f"{name}.bvh, line {line}:") as err:
+            load_clip(path)
+        assert "\n" not in str(err.value)
+    latin1 = tmp_path / "bad" / "latin1.bvh"
+    latin1.write_bytes(text.replace("JOINT Spine", "JOINT Sp\xefne", 1).encode("latin-1"))
+    with pytest.raises(FormatError, match=r"latin1\.bvh, line \d+: not UTF-8"):
+        load_clip(latin1)
+    # a clip named without content and style takes them from its JSON sidecar: a broken one is an error
+    (tmp_path / "side").mkdir()
+    (tmp_path / "side" / "clip.bvh").write_text(text)
+    (tmp_path / "side" / "clip.json").write_text('{"content": "bow",\n "style"')
+    with pytest.raises(FormatError, match=r"clip\.json, line 2: not valid JSON"):
+        load_clip(tmp_path / "side" / "clip.bvh")
+    (tmp_path / "side" / "clip.json").write_bytes(b'{"content": "b\xe9w"}')
+    with pytest.raises(FormatError, match=r"clip\.json, line 1: not UTF-8"):
+        load_clip(tmp_path / "side" / "clip.bvh")
+    (tmp_path / "side" / "clip.json").write_text("[]")
+    with pytest.raises(FormatError, match=r"clip\.json: not a JSON object"):
+        load_clip(tmp_path / "side" / "clip.bvh")
+    # through the command: one sentence, exit 2
+    assert main(["corpus", "build", "--mocap", str(tmp_path / "bad"), "--out", str(tmp_path / "o"), "--clips", "1"]) == 2
+    err = capsys.readouterr().err.strip()              # after the progress bar, one sentence
+    assert "Traceback" not in err and err.splitlines()[-1].startswith("bodyformer: error: ")
+    assert ".bvh, line" in err.splitlines()[-1]

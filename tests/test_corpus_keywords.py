@@ -60,6 +60,11 @@ def test_keyword_corpus_speaks_lexicon_words_in_training_voices_and_words_only(t
     other = tmp_path / "other"
     assert main(["corpus", "keywords", "--corpus", str(corpus), "--out", str(other), "--clips", "1", "--seed", "5"]) == 0
     assert (out / "tsv" / "kw_0000.tsv").read_bytes() != (other / "tsv" / "kw_0000.tsv").read_bytes()
+    # a rebuild with fewer clips into the same folder leaves none of the earlier build's clips
+    (out / "wav" / "mine.wav").write_bytes(b"")                # not a file this command names: kept
+    assert main(["corpus", "keywords", "--corpus", str(corpus), "--out", str(out), "--clips", "1", "--seed", "4"]) == 0
+    assert sorted(p.name for p in (out / "wav").iterdir()) == ["kw_0000.wav", "mine.wav"]
+    assert [p.name for p in (out / "tsv").iterdir()] == ["kw_0000.tsv"]
 
 
 @needs_espeak

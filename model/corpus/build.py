@@ -43,6 +43,7 @@ import argparse
 import hashlib
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -83,6 +84,7 @@ VOICE_VARIANTS = ["m1", "m2", "m3", "m4", "m5", "m6", "m7", "f1", "f2", "f3", "f
 # corpus could produce; `bodyformer eval` scores them as the another_take baseline.
 TEST_TAKES = 4
 TAKE_STREAM = 9000
+CLIP_NAME = re.compile(r"(train|validation|test)_\d{4,}")     # SPLIT_NNNN, the clips this command writes
 
 # Words that never take a beat.
 FUNCTION_WORDS = set("""a an the and or but so of to in on at by for with from as is are was were be been
@@ -421,6 +423,7 @@ def run(args: argparse.Namespace) -> int:
     for stale in (out / "takes").glob("*.bvh"):    # a build before this one's (other seed, more takes)
         stale.unlink()
     splits = clip_splits(n_clips, args.seed) + ["train"] * n_extra
+    remove_stale_clips(out, {f"{split}_{i:04d}" for i, split in enumerate(splits)}, CLIP_NAME)
     text_sets = texts.split_texts(args.seed)
     voices = voice_splits(args.seed)
     entries = []
@@ -456,6 +459,17 @@ def run(args: argparse.Namespace) -> int:
     print(f"corpus: {len(entries)} clips ({counts['train']} train, {counts['validation']} validation, "
           f"{counts['test']} test), {hours:.2f} h, from {lib.n_files} mocap files -> {out}")
     return 0
+
+
+def remove_stale_clips(out: Path, names: set[str], pattern: re.Pattern,
+                       layout=(("wav", ".wav"), ("bvh", ".bvh"), ("tsv", ".tsv"))) -> None:
+    """Delete the clip files an earlier build left in `out` that this one does not write (a build with
+    fewer clips, or another seed's splits): files named as the build names them (`pattern`) but not
+    in `names`. Other files are left alone (and are no clips of a corpus whose manifest omits them)."""
+    for sub, suffix in layout:
+        for path in (out / sub).glob(f"*{suffix}"):
+            if pattern.fullmatch(path.stem) and path.stem not in names:
+                path.unlink()
 
 
 def _write_text(path: Path, text: str) -> None:

@@ -38,6 +38,7 @@ from bodyformer.model.speech.audio import SAMPLE_RATE_HZ
 CARRIERS_PER_CLIP = 8
 FORMAT = "bodyformer-keyword-corpus"
 _WORD = re.compile(r"[A-Za-z']+")
+KW_NAME = re.compile(r"kw_\d{4,}")      # clip_name's, the clips this command writes
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -68,6 +69,10 @@ def carrier_sentence(rng: np.random.Generator, lexicon_words: list[str], vocabul
     return text[0].upper() + text[1:] + "."
 
 
+def clip_name(index: int) -> str:
+    return f"kw_{index:04d}"
+
+
 def make_clip(index: int, seed: int, voices: list[str], lexicon_words: list[str],
               vocabulary: list[str]) -> dict:
     """One clip: audio (float32, 16 kHz), words [(text, start_s, end_s)] and its manifest entry."""
@@ -87,7 +92,7 @@ def make_clip(index: int, seed: int, voices: list[str], lexicon_words: list[str]
         pieces += [utt.audio, pause]
         t_s += utt.duration_s + len(pause) / SAMPLE_RATE_HZ
     audio = np.concatenate(pieces)
-    entry = {"name": f"kw_{index:04d}", "voice": voice, "rate_wpm": rate, "pitch": pitch,
+    entry = {"name": clip_name(index), "voice": voice, "rate_wpm": rate, "pitch": pitch,
              "pitch_range": pitch_range, "duration_s": round(len(audio) / SAMPLE_RATE_HZ, 3),
              "sentences": sentences}
     return {"audio": audio, "words": words, "entry": entry}
@@ -107,7 +112,7 @@ def read_manifest(dataset: Path) -> dict:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from bodyformer.model.corpus.build import _write_text
+    from bodyformer.model.corpus.build import _write_text, remove_stale_clips
     from bodyformer.model.corpus.lexicon import load_lexicon
     from bodyformer.model.corpus.tts import check_espeak
     from bodyformer.model.speech.audio import write_wav
@@ -129,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
     out: Path = args.out
     for sub in ("wav", "tsv"):
         (out / sub).mkdir(parents=True, exist_ok=True)
+    remove_stale_clips(out, {clip_name(i) for i in range(args.clips)}, KW_NAME, (("wav", ".wav"), ("tsv", ".tsv")))
     entries = []
     for i in tqdm(range(args.clips), desc="keyword clips", unit="clip"):
         clip = make_clip(i, args.seed, voices, lexicon_words, vocabulary)

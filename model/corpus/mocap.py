@@ -36,6 +36,7 @@ UPPER_JOINTS = ("Spine", "Chest", "Neck", "Head", "Shoulder_L", "UpperArm_L", "L
                 "Shoulder_R", "UpperArm_R", "LowerArm_R", "Hand_R")
 # Joints whose speed measures how much a gesture moves (m/s, summed).
 ACTIVITY_JOINTS = ("Head", "LowerArm_L", "Hand_L", "LowerArm_R", "Hand_R")
+NAMED_JOINTS = ("UpperLeg_L", "UpperLeg_R", *ACTIVITY_JOINTS)   # the joints the builder looks up by name
 
 
 @dataclass
@@ -78,9 +79,12 @@ def _euler_order(channels: list[str]) -> str:
 def parse_bvh(path: Path) -> tuple[Skeleton, float, np.ndarray]:
     """Parse a BVH file: (skeleton, frame time in s, motion (F, C) in file units)."""
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise UserError(f"{path}: cannot read the BVH file ({exc.strerror}).") from None
+    except UnicodeDecodeError as exc:
+        raise FormatError(path, f"not UTF-8 text (byte {exc.start}); is this a BVH file?",
+                          _line_of_byte(path, exc.start)) from None
     lines = text.splitlines()
     names: list[str] = []
     parents: list[int] = []
@@ -95,6 +99,8 @@ def parse_bvh(path: Path) -> tuple[Skeleton, float, np.ndarray]:
         if not tok:
             continue
         key = tok[0]
+        if key in ("ROOT", "JOINT", "OFFSET", "CHANNELS") and not _hierarchy_line_ok(tok, stack, len(names)):
+            raise FormatError(path, f"bad {key} line {raw.strip()!r} in the hierarchy.", i + 1)
         if key in ("ROOT", "JOINT"):
             names.append(tok[1])
             parents.append(stack[-1] if stack else -1)
@@ -127,9 +133,12 @@ def parse_bvh(path: Path) -> tuple[Skeleton, float, np.ndarray]:
         frame_time_s = float(lines[i + 2].split(":")[1])
     except (IndexError, ValueError):
         raise FormatError(path, "bad Frames / Frame Time lines after MOTION.", i + 2) from None
+    if n_frames < 1:
+        raise FormatError(path, f"Frames: {n_frames}; a mocap clip needs at least one frame.", i + 2)
+    if not 0.0 < frame_time_s < math.inf:
+        raise FormatError(path, f"Frame Time: {frame_time_s:g}; it must be a positive number of seconds.", i + 3)
     n_ch = sum(len(c) for c in channels)
-    body = "\n".join(lines[i + 3:i + 3 + n_frames])
-    values = np.array(body.split(), dtype=np.float64)
+    values = _motion_values(path, lines, i + 3, n_frames)
     if values.size != n_frames * n_ch:
         raise FormatError(path, f"expected {n_frames} frames of {n_ch} channels; the file is truncated.",
                           i + 3 + min(n_frames, len(lines) - i - 3))
@@ -137,6 +146,41 @@ def parse_bvh(path: Path) -> tuple[Skeleton, float, np.ndarray]:
     # The moving root is the first joint whose position channels vary (Bandai: Hips under joint_Root).
     skel = Skeleton(names, parents, np.array(offsets), channels, header, root_joint=0)
     return skel, frame_time_s, motion
+
+
+def _line_of_byte(path: Path, offset: int) -> int:
+    """The 1-based line of byte `offset` in the file."""
+    return path.read_bytes()[:offset].count(b"\n") + 1
+
+
+def _hierarchy_line_ok(tok: list[str], stack: list[int], n_joints: int) -> bool:
+    """Whether a ROOT/JOINT, OFFSET or CHANNELS line can be read (numbers where numbers belong)."""
+    if tok[0] in ("ROOT", "JOINT"):
+        return len(tok) >= 2
+    try:
+        if tok[0] == "OFFSET":
+            return len(tok) >= 4 and bool(stack) and all(math.isfinite(float(v)) for v in tok[1:4])
+        return 0 <= int(tok[1]) <= len(tok) - 2 and bool(stack) and 0 <= stack[-1] < n_joints
+    except (ValueError, IndexError):
+        return False
+
+
+def _motion_values(path: Path, lines: list[str], start: int, n_frames: int) -> np.ndarray:
+    """The numbers of the `n_frames` motion lines from line index `start`, all finite."""
+    try:
+        values = np.array("\n".join(lines[start:start + n_frames]).split(), dtype=np.float64)
+    except ValueError:
+        values = None
+    if values is None or not np.isfinite(values).all():
+        for k, raw in enumerate(lines[start:start + n_frames]):
+            for v in raw.split():
+                try:
+                    ok = math.isfinite(float(v))
+                except ValueError:
+                    ok = False
+                if not ok:
+                    raise FormatError(path, f"motion value {v!r} is not a finite number.", start + k + 1)
+    return values
 
 
 def _channel_columns(skel: Skeleton) -> list[tuple[list[int], list[int]]]:
@@ -284,6 +328,9 @@ def load_clip(path: Path, skel_ref: Skeleton | None = None) -> tuple[Skeleton, M
     skel, frame_time_s, motion = parse_bvh(path)
     if skel_ref is not None and skel.names != skel_ref.names:
         raise FormatError(path, "its skeleton differs from the other mocap files; use one skeleton.")
+    missing = [n for n in NAMED_JOINTS if n not in skel.names]
+    if missing:
+        raise FormatError(path, f"its skeleton lacks the joints {', '.join(missing)} of the Bandai Namco one.")
     skel.root_joint = skel.index("Hips") if "Hips" in skel.names else 0
     quats, pos, _ = motion_to_quats(skel, motion)
     hips = pos[:, skel.root_joint]
@@ -303,7 +350,16 @@ def _labels(path: Path) -> tuple[str, str]:
         return parts[1], parts[2]
     meta = path.with_suffix(".json")
     if meta.exists():
-        d = json.loads(meta.read_text())
+        try:
+            d = json.loads(meta.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise UserError(f"{meta}: cannot read the clip's labels ({exc.strerror}).") from None
+        except UnicodeDecodeError as exc:
+            raise FormatError(meta, f"not UTF-8 text (byte {exc.start}).", _line_of_byte(meta, exc.start)) from None
+        except json.JSONDecodeError as exc:
+            raise FormatError(meta, f"not valid JSON ({exc.msg}).", exc.lineno) from None
+        if not isinstance(d, dict):
+            raise FormatError(meta, "not a JSON object with the clip's content and style.")
         return str(d.get("content", "unknown")), str(d.get("style", "unknown"))
     return "unknown", "unknown"
 

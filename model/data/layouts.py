@@ -11,7 +11,8 @@ A clip is the set of files sharing a stem. A clip without a transcript is kept (
 words are then empty); a clip without motion or audio is skipped and counted.
 The GENEA-2023 naming `NAME_main-agent.*` is read as clip `NAME_main-agent`.
 An optional `manifest.json` (written by `bodyformer corpus build`) gives each clip's
-split; without it every clip is "train".
+split; without it every clip is "train". Where its "clips" list exists, a clip it does not list
+is not one of the dataset's (e.g. left by an earlier build into the same folder) and is skipped.
 """
 from __future__ import annotations
 
@@ -50,15 +51,18 @@ def detect_layout(dataset: Path) -> str:
                     "or Audio/ and Motion/ (Trinity) inside it")
 
 
-def _read_splits(dataset: Path) -> dict[str, str]:
+def _read_splits(dataset: Path) -> dict[str, str] | None:
+    """Clip name -> split from manifest.json; None where there is no manifest listing clips."""
     manifest = dataset / "manifest.json"
     if not manifest.is_file():
-        return {}
+        return None
     try:
         data = json.loads(manifest.read_text())
     except (OSError, ValueError) as exc:
         raise UserError(f"{manifest} is not valid JSON ({exc}); rebuild the corpus or remove it") from None
-    clips = data.get("clips", []) if isinstance(data, dict) else []
+    clips = data.get("clips") if isinstance(data, dict) else None
+    if not isinstance(clips, list):
+        return None
     return {c["name"]: c.get("split", "train") for c in clips if isinstance(c, dict) and "name" in c}
 
 
@@ -68,10 +72,14 @@ def list_clips(dataset: Path, split: str | None = None) -> list[ClipFiles]:
     dirs = LAYOUTS[detect_layout(dataset)]
     splits = _read_splits(dataset)
     clips = []
+    unlisted = 0
     for wav in sorted((dataset / dirs["audio"]).glob("*.wav")):
         stem = wav.stem
         bvh = dataset / dirs["motion"] / f"{stem}.bvh"
         if not bvh.is_file():
+            continue
+        if splits is not None and stem not in splits:
+            unlisted += 1
             continue
         transcript = None
         for suffix in TRANSCRIPT_SUFFIXES:
@@ -79,10 +87,12 @@ def list_clips(dataset: Path, split: str | None = None) -> list[ClipFiles]:
             if candidate.is_file():
                 transcript = candidate
                 break
-        clip = ClipFiles(stem, wav, bvh, transcript, splits.get(stem, "train"))
+        clip = ClipFiles(stem, wav, bvh, transcript, splits[stem] if splits is not None else "train")
         if split is None or clip.split == split:
             clips.append(clip)
     if not clips:
         which = f" in split '{split}'" if split else ""
-        raise UserError(f"dataset {dataset} has no clips{which} (a clip is a WAV and a BVH with the same name)")
+        skipped = f", besides {unlisted} that its manifest.json does not list" if unlisted else ""
+        raise UserError(f"dataset {dataset} has no clips{which} (a clip is a WAV and a BVH with the same name"
+                        f"{skipped})")
     return clips
