@@ -16,9 +16,11 @@ Conventions:
   tick u leaves at ``pts(u) + delay_ns + FRAME_NS``, ``pts(u) = pts_k + frac(u) * FRAME_NS``.
 - ``pts_k`` is the offered frame's own pts when known (so drift corrections of the capture clock are
   followed); a frame not yet offered is extrapolated from the newest offered one at 50 ms a frame.
-- If a tick's poses are not there at its time, the last pose sent is held (sent again), an underrun
-  is counted, and nothing waits. A pose that arrives after its tick is kept for later
-  interpolation only (counted as ``late``).
+- If a tick's poses are not there at its time, an underrun is counted, nothing waits, and the tick
+  shows the newest pose there is of a frame up to its own: a pose that arrived after its tick
+  (counted as ``late``) if there is one newer than the last sent, else the last pose sent again.
+  So poses that are all late by more than the delay still move the avatar, a frame or more behind,
+  instead of one held pose for as long as they stay late.
 - The scheduler starts at the first offered frame (or ``start(frame, pts_ns)``) and never
   sends a tick before it.
 
@@ -129,6 +131,7 @@ class PlayoutScheduler:
         self._next_tick: int | None = None
         self._waiting_for: set[int] = set()  # frames an underrun tick wanted
         self._last_sent: HumanoidPose | None = None
+        self._newest_late: HumanoidPose | None = None  # newest pose offered after its tick went out
         self.stats = PlayoutStats()
 
     @property
@@ -150,7 +153,10 @@ class PlayoutScheduler:
             self._waiting_for.discard(pose.frame)
             self.stats.late += 1
         if pose.frame < self._tick_frame(self._next_tick)[0]:
-            return  # no tick to come needs it
+            # no tick to come shows it in time; an underrun may still show it, late
+            if self._newest_late is None or pose.frame > self._newest_late.frame:
+                self._newest_late = pose
+            return
         if self._newest is None or pose.frame >= self._newest.frame:
             self._newest = pose
         self._poses[pose.frame] = pose
@@ -209,12 +215,20 @@ class PlayoutScheduler:
         else:
             self.stats.underruns += 1
             self._waiting_for.update(missing)
-            # hold the last pose sent; at the very start, the newest pose there is (or nothing)
-            pose = self._last_sent if self._last_sent is not None else self._poses.get(k)
+            pose = self._hold(k)
         self._last_sent = pose
         if pose is not None:
             self.stats.sent += 1
         return OutputFrame(tick, send_ns, pts_ns, k, phase, pose, interpolated, bool(missing))
+
+    def _hold(self, k: int) -> HumanoidPose | None:
+        """What an underrun tick of frame k shows: the newest pose of a frame up to k there is (one
+        that came late, or frame k itself when k + 1 is missing), else the last pose sent."""
+        best = self._last_sent
+        for pose in (self._newest_late, self._poses.get(k)):
+            if pose is not None and pose.frame <= k and (best is None or pose.frame > best.frame):
+                best = pose
+        return best
 
     def _forget_before(self, k: int) -> None:
         for old in [f for f in self._poses if f < k]:

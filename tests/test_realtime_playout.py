@@ -63,6 +63,21 @@ def test_a_missing_pose_holds_the_last_and_counts_an_underrun_without_waiting():
     assert [o.tick for _, o in sent] == list(range(10))  # never skips, never repeats a tick
 
 
+def test_poses_all_later_than_the_delay_still_move_the_avatar_a_frame_behind():
+    """A machine too slow for its delay (or a capture clock that jumped): every pose arrives 80 ms
+    after its tick. Each tick is an underrun, and shows the newest pose that has come, not the
+    first pose held for as long as it lasts."""
+    clock = VirtualClock(PTS0_NS)
+    sched = PlayoutScheduler(DELAY_NS, out_fps=20)
+    ready = {k: PTS0_NS + k * FRAME_NS + DELAY_NS + 80_000_000 for k in range(30)}
+    sent = _run(sched, clock, ready, PTS0_NS + 29 * FRAME_NS + DELAY_NS)
+    shown = [o.pose.frame for _, o in sent if o.pose is not None]
+    assert len(sent) >= 25 and all(o.underrun for _, o in sent[1:])
+    assert len(set(shown)) >= 20, f"the avatar froze: it showed only frames {sorted(set(shown))}"
+    assert shown == sorted(shown) and all(o.pose.frame <= o.frame for _, o in sent if o.pose is not None)
+    assert [o.frame - o.pose.frame for _, o in sent[5:]] == [2] * len(sent[5:])   # 80 ms late: 2 frames
+
+
 def test_sixty_fps_interpolates_with_one_more_frame_of_delay():
     clock = VirtualClock(PTS0_NS)
     sched = PlayoutScheduler(DELAY_NS, out_fps=60)
