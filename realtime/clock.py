@@ -100,6 +100,11 @@ class CaptureClock:
 
     ``latency_ns`` is the fixed ADC-to-callback latency the driver reports (PortAudio's input
     latency); it shifts all timestamps and cannot be measured from callback times alone.
+
+    Lost samples (the driver's input overflow) break the line: every later sample was captured
+    later than its count says, by the unknown length of what was lost. ``resync(n)`` forgets the
+    fit and lets the output slew at the warm-up rate for ``warmup_s`` of audio from sample n, so a
+    100 ms loss is caught up in about 3 s of audio instead of minutes at ``max_slew``.
     """
 
     def __init__(self, sample_rate_hz: float, latency_ns: int = 0, block_s: float = 1.0,
@@ -112,6 +117,8 @@ class CaptureClock:
         self.latency_ns = int(latency_ns)
         self._block_samples = max(1, int(round(block_s * self.sample_rate_hz)))
         self._warmup_samples = int(round(warmup_s * self.sample_rate_hz))
+        self._warmup_until_n = float(self._warmup_samples)   # the fast slew lasts until this sample
+        self._fallback_residual_ns = 0.0
         self._max_slew = float(max_slew)
         self._warmup_slew = float(warmup_slew)
         self._blocks: deque[tuple[float, float]] = deque(maxlen=int(window_blocks))
@@ -140,6 +147,16 @@ class CaptureClock:
             self._block_min = (float(n_end), residual_ns)
         self.n_observed = max(self.n_observed, int(n_end))
 
+    def resync(self, n: float) -> None:
+        """Samples were lost before sample ``n`` (an input overflow): fit afresh from here."""
+        if self._origin_ns is not None:
+            self._fallback_residual_ns = self._residual_ns(n)   # until a callback after the loss
+        self._blocks.clear()
+        self._block_index = -1
+        self._block_min = None
+        self._fit = None
+        self._warmup_until_n = float(n) + self._warmup_samples
+
     def _refit(self) -> None:
         pts = self._blocks
         if len(pts) < 3:
@@ -159,7 +176,7 @@ class CaptureClock:
         candidates = [p[1] for p in self._blocks]
         if self._block_min is not None:
             candidates.append(self._block_min[1])
-        return min(candidates)
+        return min(candidates) if candidates else self._fallback_residual_ns
 
     def model_time_ns(self, n: float) -> float:
         """The fitted (unslewed) ADC time of sample n, as a float."""
@@ -178,7 +195,7 @@ class CaptureClock:
             if dn < 0:
                 raise ValueError("CaptureClock.time_of() needs non-decreasing sample indices")
             step_nom = dn * self.period_nom_ns
-            slew = self._warmup_slew if n < self._warmup_samples else self._max_slew
+            slew = self._warmup_slew if n < self._warmup_until_n else self._max_slew
             step = min(max(target - self._last_out_ns, step_nom * (1 - slew)), step_nom * (1 + slew))
             out = self._last_out_ns + step
         self._last_n = n

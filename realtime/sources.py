@@ -204,6 +204,20 @@ def _skip_portaudio_teardown() -> None:
         atexit.unregister(handler)
 
 
+def observe_callbacks(capture, times_n, times_ns, first: int, end: int,
+                      overflow: tuple[int, int] | None) -> None:
+    """Feed the capture clock the timing records of callbacks first..end-1, oldest first (rings of
+    records: callback c at c % size; only the newest `size` are there). At the callback of an input
+    overflow (`overflow` = (callback index, its first native sample)) the clock is resynced first:
+    the samples lost before it break the count's line."""
+    size = times_n.size
+    for c in range(max(first, end - size), end):
+        if overflow is not None and c == overflow[0]:
+            capture.resync(overflow[1])
+        j = c % size
+        capture.observe(int(times_n[j]), int(times_ns[j]))
+
+
 class MicSource:
     """The microphone as timestamped 16 kHz chunks. Use as a context manager or start()/stop();
     iterate (or call ``read(timeout_s)``) to get chunks."""
@@ -224,6 +238,7 @@ class MicSource:
         self._times_n = np.zeros(4096, np.int64)  # per callback: cumulative count after it
         self._times_ns = np.zeros(4096, np.int64)  # per callback: monotonic time it ran
         self._n_callbacks = 0
+        self._overflow: tuple[int, int] | None = None  # (callback index, its first native sample)
         self._chunks: queue.Queue = queue.Queue(maxsize=max(1, int(queue_s * 1000 / chunk_ms)))
         self._stop = threading.Event()
         self._error: BaseException | None = None
@@ -234,6 +249,8 @@ class MicSource:
     def _callback(self, indata, frames, time_info, status):
         if status.input_overflow:
             self.stats.overflows += 1
+            # samples were lost before this callback's: the reader resyncs the capture clock here
+            self._overflow = (self._n_callbacks, self._written)
         ring = self._ring
         size = ring.size
         w = self._written % size
@@ -299,10 +316,8 @@ class MicSource:
         while not self._stop.is_set():
             n_cb = self._n_callbacks
             written = self._written
-            # timing records, oldest first (the ring of records holds 4096 callbacks)
-            for c in range(max(seen_callbacks, n_cb - self._times_n.size), n_cb):
-                j = c % self._times_n.size
-                self._capture.observe(int(self._times_n[j]), int(self._times_ns[j]))
+            observe_callbacks(self._capture, self._times_n, self._times_ns, seen_callbacks, n_cb,
+                              self._overflow)
             seen_callbacks = n_cb
             if written - read > size - 1024:  # a whole ring behind: skip ahead, keep timing right
                 skip = written - read - size // 2

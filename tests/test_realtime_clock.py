@@ -69,3 +69,62 @@ def test_capture_clock_fractional_indices_for_resampled_streams():
     assert t_b - t_a == pytest.approx(62_500, abs=2)
     with pytest.raises(ValueError):
         cc.time_of(10.0)
+
+
+def test_after_lost_samples_a_resync_catches_the_clock_up_in_seconds_not_minutes():
+    """The driver loses 100 ms of input at 20 s (an overflow): from then every sample was captured
+    100 ms later than its count says. Told at the overflow's callback, the clock is within 1 ms
+    again 5 s later; untold, its 500 ppm slew would still be ~97 ms early then."""
+    callback_ns, true_first_ns = _simulate(0.0, seconds=40, seed=3)
+    lost_at = int(20 * 16000 / 320)
+    callback_ns[lost_at:] += 100_000_000
+    true_first_ns[lost_at:] += 100_000_000
+    settled = lost_at + int(5 * 16000 / 320)
+
+    def stamps(resync):
+        cc = CaptureClock(16000, latency_ns=3_000_000)
+        out = []
+        for i, t in enumerate(callback_ns):
+            if resync and i == lost_at:
+                cc.resync(cc.n_observed)
+            out.append(cc.stamp(320, int(t)))
+        return np.array(out, dtype=np.int64)
+
+    told_ns, untold_ns = stamps(True), stamps(False)
+    told, untold = (told_ns - true_first_ns) / 1e6, (untold_ns - true_first_ns) / 1e6
+    assert np.max(np.abs(told[settled:])) < 1.0, np.max(np.abs(told[settled:]))
+    assert np.min(np.abs(untold[settled:settled + 50])) > 80       # what the overflow did before
+    assert np.all(np.diff(told_ns) > 0)                             # still monotone
+
+
+def test_the_microphone_reader_resyncs_its_clock_at_the_overflows_callback():
+    """sources.observe_callbacks, the MicSource reader's timing step: callback records in rings, an
+    overflow at callback 1000 of 2000 (100 ms lost before it). The clock it feeds reads the samples
+    after the loss 100 ms later; fed without the overflow it would not have moved yet."""
+    from bodyformer.realtime.sources import observe_callbacks
+
+    callback_ns, true_first_ns = _simulate(0.0, seconds=40, seed=4)
+    lost_at = 1000
+    callback_ns[lost_at:] += 100_000_000
+    true_first_ns[lost_at:] += 100_000_000
+    n_end = np.arange(1, callback_ns.size + 1) * 320
+
+    check = lost_at + 256                                    # 5 s after the loss
+    late, truth = int(n_end[check]) - 320, true_first_ns[check]
+
+    def clock_after(overflow):
+        cc = CaptureClock(16000, latency_ns=3_000_000)
+        times_n, times_ns = np.zeros(64, np.int64), np.zeros(64, np.int64)
+        for first in range(0, check, 16):                  # the reader wakes every 16 callbacks
+            end = first + 16
+            times_n[np.arange(first, end) % 64] = n_end[first:end]
+            times_ns[np.arange(first, end) % 64] = callback_ns[first:end]
+            seen = overflow if overflow is not None and first <= overflow[0] < end else None
+            observe_callbacks(cc, times_n, times_ns, first, end, seen)
+            cc.time_of(float(n_end[first]) - 320)           # the reader stamps its chunks as it goes
+        return cc
+
+    told = clock_after((lost_at, int(n_end[lost_at - 1])))
+    untold = clock_after(None)
+    assert abs(told.time_of(late) - truth) < 1_000_000
+    assert abs(untold.time_of(late) - truth) > 80_000_000
