@@ -85,17 +85,12 @@ def test_soak_fields(capsys, tiny_checkpoint):
     for key in ("latency_first_tenth_ms", "latency_last_tenth_ms"):
         assert s[key]["n"] > 0 and s[key]["p99"] >= s[key]["p50"] > 0
     assert s["underruns"] >= 0 and s["rss_start_mb"] > 0 and s["rss_end_mb"] > 0
-    assert r["input_overflows"] == 0 or r["input_overflows"] > 0
+    # counted (a WAV replay's chunks that reached the loop later than a microphone's ring would hold)
+    assert isinstance(r["input_overflows"], int) and r["input_overflows"] >= 0
     assert "p99_drift_ms" in s and "asr_backlog_max_s" in s
     assert "soak: underruns" in bench.format_soak(r)
 
 
-def test_asr_stub_or_dispatch(capsys):
-    import importlib.util
-    if importlib.util.find_spec("bodyformer.realtime.bench_asr") is not None:
-        pytest.skip("bench asr is built (realtime/bench_asr.py); its own tests cover it")
-    assert main(["bench", "asr"]) == 2
-    assert "not built yet" in capsys.readouterr().err
 
 
 def test_delivery_report_counts():
