@@ -167,6 +167,34 @@ def _make_step_module(model, weight_magnitude: float = PAPER_MAGNITUDE_WEIGHT,
     return StepModule()
 
 
+def step_seed(seed: int, stage: str, step: int, rank: int = 0) -> int:
+    """The seed of one training step's random draws: a resumed run draws what an unbroken one did."""
+    return hash((int(seed), STAGES.index(stage), int(step), int(rank))) % 2**63
+
+
+class EpochSampler:
+    """The order of the crops: a permutation drawn from (seed, epoch) alone, from position `start` on,
+    so a run resumed mid-epoch takes the crops an unbroken run would have taken, in the same order
+    (torch's RandomSampler drew each epoch from its generator's history, restarted by a resume)."""
+
+    def __init__(self, n: int, seed: int):
+        self.n, self.seed = int(n), int(seed)
+        self.epoch, self.start = 0, 0
+
+    def set_epoch(self, epoch: int, start: int = 0) -> None:
+        self.epoch, self.start = int(epoch), max(0, int(start))
+
+    def __iter__(self):
+        import torch
+
+        order = torch.randperm(self.n, generator=torch.Generator().manual_seed(
+            hash((self.seed, self.epoch)) % 2**63))
+        return iter(order[self.start:].tolist())
+
+    def __len__(self) -> int:
+        return self.n - min(self.start, self.n)
+
+
 def lr_factor(step: int, total: int, warmup: int) -> float:
     """Linear warm-up to 1 over `warmup` steps, then cosine decay to 0 at `total`."""
     if warmup > 0 and step < warmup:
@@ -600,9 +628,9 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
     if dist_info.world > 1:
         sampler = torch.utils.data.distributed.DistributedSampler(dataset, seed=args.seed)
     else:
-        sampler = torch.utils.data.RandomSampler(dataset, generator=torch.Generator().manual_seed(args.seed))
+        sampler = EpochSampler(len(dataset), args.seed)
     loader = torch.utils.data.DataLoader(dataset, batch_size=args.batch_size, sampler=sampler)
-    steps_per_epoch = max(1, len(loader))
+    steps_per_epoch = max(1, -(-len(sampler) // args.batch_size))
     total = args.steps if args.steps is not None else int(math.ceil((args.epochs or 10) * steps_per_epoch))
     done = int(progress.get(stage, 0))
     if done >= total:
@@ -654,7 +682,7 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
             raise UserError(f"{out / 'last.pt'} holds an optimizer for other parameters than this run's (a flag "
                             f"such as --keyword-weight changed them); resume with the original flags or start "
                             f"afresh with --no-resume.") from None
-    gen = torch.Generator().manual_seed(hash((args.seed, STAGES.index(stage), done, dist_info.rank)) % 2**63)
+    gen = torch.Generator()
     model.train()
     bar = tqdm(total=total, initial=done, desc=stage, disable=not dist_info.main, file=sys.stderr,
                dynamic_ncols=True)
@@ -665,12 +693,18 @@ def _train_stage(stage, args, data, model, cfg, device, dist_info, out, progress
     epoch = step // steps_per_epoch
     while step < total:
         dataset.set_epoch(epoch)
-        if hasattr(sampler, "set_epoch"):
+        if isinstance(sampler, EpochSampler):    # a resume starts at the batch it stopped before
+            sampler.set_epoch(epoch, start=(step - epoch * steps_per_epoch) * args.batch_size)
+        else:
             sampler.set_epoch(epoch)
         for batch in loader:
             if step >= total:
                 break
             batch = {k: v.to(device) for k, v in batch.items()}
+            # every draw of a step (lookahead, offsets, masks, dropout) from its own seed
+            seed = step_seed(args.seed, stage, step, dist_info.rank)
+            gen.manual_seed(seed)
+            torch.manual_seed(seed ^ 0x5DEECE66D)
             lr = base_lr * lr_factor(step, total, warmup)
             for g in opt.param_groups:
                 g["lr"] = lr * g.get("lr_scale", 1.0)

@@ -718,3 +718,43 @@ def test_a_resume_whose_flags_change_the_optimizers_parameters_is_a_one_line_err
     assert train_mod.run(_crossmodal(cache, run, tiny_config, steps=1)) == 0
     with pytest.raises(UserError, match="original flags"):
         train_mod.run(_crossmodal(cache, run, tiny_config, steps=2, keyword_weight=1.0))
+
+
+def test_a_resumed_run_trains_the_model_an_unbroken_run_trains(cache, tiny_config, tmp_path, monkeypatch):
+    """Stopped after the checkpoint of step 3 (mid-epoch: 5 steps an epoch) and resumed, a run draws the same crops in
+    the same order and the same per-step noise (lookahead, offsets, masks, dropout) as one that ran
+    through: the weights come out the same. Before, the resumed epoch replayed epoch 0's order from
+    its first crop and every draw came from a generator restarted at the resume."""
+    kw = dict(config=tiny_config, stage="crossmodal", steps=8, batch_size=8, seq_frames=24,
+              save_every=3, lr=1e-3, dropout=0.2)
+    assert train_mod.run(make_args(cache, tmp_path / "through", **kw)) == 0
+    real_lr_factor = train_mod.lr_factor
+
+    def stop_at_step_4(step, total, warmup):
+        if step == 4:
+            raise KeyboardInterrupt                # killed during step 4, after last.pt of step 3
+        return real_lr_factor(step, total, warmup)
+    monkeypatch.setattr(train_mod, "lr_factor", stop_at_step_4)
+    with pytest.raises(KeyboardInterrupt):
+        train_mod.run(make_args(cache, tmp_path / "resumed", **kw))
+    monkeypatch.setattr(train_mod, "lr_factor", real_lr_factor)
+    assert load_checkpoint(tmp_path / "resumed" / "last.pt").extra["resume"]["progress"]["crossmodal"] == 3
+    assert train_mod.run(make_args(cache, tmp_path / "resumed", **kw)) == 0
+
+    through = load_checkpoint(tmp_path / "through" / "model.pt").model.state_dict()
+    resumed = load_checkpoint(tmp_path / "resumed" / "model.pt").model.state_dict()
+    assert through.keys() == resumed.keys()
+    for name in through:
+        assert torch.equal(through[name], resumed[name]), name
+
+
+def test_the_epoch_order_depends_on_seed_and_epoch_only_and_starts_where_asked():
+    a = train_mod.EpochSampler(10, seed=3)
+    a.set_epoch(2)
+    order = list(a)
+    assert sorted(order) == list(range(10))
+    b = train_mod.EpochSampler(10, seed=3)
+    b.set_epoch(2, start=4)
+    assert list(b) == order[4:] and len(b) == 6
+    b.set_epoch(1)
+    assert list(b) != order
