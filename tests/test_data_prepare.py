@@ -55,7 +55,7 @@ def test_a_manifest_names_the_clips_and_others_beside_it_are_no_data(tmp_path):
         list_clips(ds, "validation")
 
 
-def test_prepare_builds_training_arrays_and_caches(tiny, tmp_path):
+def test_prepare_builds_training_arrays_and_caches(tiny, tmp_path, monkeypatch):
     cache = tmp_path / "cache"
     summary = prepare(tiny, cache, progress=False)
     assert summary["clips"] == 3 and summary["recomputed"] == 3
@@ -107,6 +107,13 @@ def test_prepare_builds_training_arrays_and_caches(tiny, tmp_path):
         assert set(z.files) == set(before)
         for k in before:
             np.testing.assert_array_equal(z[k], before[k])
+
+    # an edited lexicon makes other labels and predictions: every clip is computed again
+    from bodyformer.model.corpus import lexicon as lexicon_mod
+    edited = tmp_path / "lexicon.json"
+    edited.write_bytes(lexicon_mod.LEXICON_PATH.read_bytes().replace(b"}", b"} ", 1))
+    monkeypatch.setattr(lexicon_mod, "LEXICON_PATH", edited)
+    assert prepare(tiny, cache, progress=False)["recomputed"] == 3
 
 
 def test_lexicon_frames_mark_the_semantics_window_around_lexicon_onsets():

@@ -116,8 +116,13 @@ def run(args) -> int:
 # --------------------------------------------------------------------------- per clip
 
 def _fingerprint(clip: ClipFiles, units_m) -> str:
+    """What a clip's cached arrays depend on: its files, the units, the feature version and the
+    lexicon (its words are never predicted, and they make the lexicon and keyword labels)."""
+    from bodyformer.model.corpus.lexicon import LEXICON_PATH
+
     h = hashlib.sha1()
     h.update(f"v{FEATURE_VERSION} units={units_m}".encode())
+    h.update(hashlib.sha1(LEXICON_PATH.read_bytes()).digest())
     for path in (clip.wav, clip.bvh, clip.transcript):
         if path is not None:
             st = path.stat()
