@@ -111,6 +111,8 @@ def test_live_realtime_streams_websocket_and_vmc(tiny_dataset, tiny_checkpoint, 
     assert any(b"/VMC/Ext/Bone/Pos" in d for d in datagrams)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["frames"] == 61 and summary["e2e_latency_ms"]["p50"] > 0
+    # VMC at 60 fps: three ticks a model frame up to the last frame's own pose, which is sent too
+    assert summary["vmc"]["sent"] == 3 * (61 - 1) + 1
     assert read_bvh(tmp_path / "rec.bvh").motion.shape[0] == 61
     log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert len(log) == 61 and all(r["sent_ns"] >= r["pts_ns"] for r in log)
