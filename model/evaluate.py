@@ -588,9 +588,14 @@ def frechet(feat_a: np.ndarray, feat_b: np.ndarray) -> float | None:
 
     from bodyformer.model.metrics import frechet_distance
 
+    if len(feat_a) < 2 or len(feat_b) < 2:     # one window (a clip under 1.9 s): no covariance
+        return None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        d = frechet_distance(feat_a, feat_b)
+        try:
+            d = frechet_distance(feat_a, feat_b)
+        except (np.linalg.LinAlgError, ValueError):
+            return None
     return max(0.0, d) if math.isfinite(d) else None
 
 

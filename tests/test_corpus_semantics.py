@@ -75,3 +75,17 @@ def test_ground_truth_rate_is_far_above_chance_and_unmatched_is_not(tmp_path):
     gt_rate = gt_hits / gt_n
     assert gt_rate >= 0.6 and gt_rate >= 2.5 * max(chance)
     assert un_n > 0 and un_hits / un_n < gt_rate - 0.25
+    assert chance == [1 / len(set(templates.labels))] * 2       # the classes the classifier answers
+
+    # Scoring the templates' own split: each window must not find its own template. Motion that
+    # is noise scored 1.0 there before (every target at distance ~0 from itself); now far below.
+    train = sorted(p.stem for p in (ds / "bvh").glob("train_*.bvh"))
+    rng = np.random.default_rng(0)
+    noise = {}
+    for name in train:
+        pos, joints = bvh_positions(ds / "bvh" / f"{name}.bvh")
+        noise[name] = (pos.mean(0) + 0.05 * rng.standard_normal(pos.shape), joints)
+    r_noise = semantics_rate(ds, motions=noise, split="train", templates=templates)
+    r_truth = semantics_rate(ds, split="train", templates=templates)
+    assert r_noise["n"] == r_truth["n"] > 0
+    assert r_noise["rate"] < r_truth["rate"] - 0.25 and r_truth["rate"] < 1.0

@@ -337,3 +337,14 @@ def test_the_keyword_spotter_rate_counts_the_lexicon_words_it_names(tiny_checkpo
     clip = types.SimpleNamespace(audio=audio, words=words)
     out = ev.keyword_spotter_rate(types.SimpleNamespace(model=model, stats=ckpt.stats), [clip])
     assert out["words"] == 4 and out["rate"] == pytest.approx(2 / 4) and out["chance"] == pytest.approx(1 / 6)
+
+
+def test_the_fgd_of_a_clip_with_one_window_is_none_not_a_crash():
+    """A clip under 1.9 s gives one feature window: no covariance, so no FGD (scipy's sqrtm raised)."""
+    from bodyformer.model.evaluate import frechet
+
+    rng = np.random.default_rng(0)
+    many = rng.standard_normal((40, 8))
+    assert frechet(many[:1], many) is None and frechet(many, many[:1]) is None
+    assert frechet(many, many) == pytest.approx(0.0, abs=1e-6)
+    assert frechet(many, many + 1.0) == pytest.approx(8.0, rel=1e-6)

@@ -11,9 +11,12 @@ The rule, all defined here:
   (with a corpus manifest, only targets the builder placed a unit on). Class means were tried and lose to
   this on held-out ground truth (a class such as ``wave`` has several shapes: left, right, both hands,
   bye): on the 1-hour corpus, nearest single window 0.86, nearest (class, mocap content) mean 0.51.
-- **Decision.** A window's class is the class of its nearest template (Euclidean, 1-nearest neighbour). The rate is the
-  fraction of targets classified as their word's class; chance is 1 / number of target classes, and the
-  rate of always answering the commonest class is reported beside it.
+- **Decision.** A window's class is the class of its nearest template (Euclidean, 1-nearest neighbour),
+  leaving out the templates of the clip being scored: scoring the training split itself, each window
+  would otherwise find its own template (distance ~0) and any motion there would score 1. The rate
+  is the fraction of targets classified as their word's class; chance is 1 / number of template
+  classes (what the classifier can answer), and the rate of always answering the commonest class is
+  reported beside it.
 
 Check it on ground truth first (``semantics_rate(dataset)`` with no motions): the rate must be far above
 chance there, or the measure means nothing for a model.
@@ -80,8 +83,14 @@ class Templates:
     names: list[str]           # where each template comes from (clip@onset:content)
     vectors: np.ndarray        # (T, D)
 
-    def classify(self, feature: np.ndarray) -> str:
+    def classify(self, feature: np.ndarray, leave_out: str | None = None) -> str:
+        """The class of the nearest template; `leave_out`: a clip whose own templates do not count."""
         d = np.linalg.norm(self.vectors - feature[None], axis=1)
+        if leave_out is not None:
+            own = np.array([n.startswith(f"{leave_out}@") for n in self.names])
+            if own.all():
+                raise ValueError(f"every template comes from {leave_out}: nothing to compare it with")
+            d[own] = np.inf
         return self.labels[int(np.argmin(d))]
 
 
@@ -170,7 +179,7 @@ def semantics_rate(dataset, motions: dict | None = None, split: str = "test",
             f = window_feature(np.asarray(pos), list(names), t.onset_s)
             if f is None:
                 continue
-            guess = templates.classify(f)
+            guess = templates.classify(f, leave_out=name)
             ok = int(guess == t.gesture_class)
             hits += ok
             total += 1
@@ -182,7 +191,7 @@ def semantics_rate(dataset, motions: dict | None = None, split: str = "test",
             per_class[t.gesture_class][1] += 1
             confusion.setdefault(t.gesture_class, {}).setdefault(guess, 0)
             confusion[t.gesture_class][guess] += 1
-    n_classes = len(per_class)
+    n_classes = len(known)
     majority = max((v[1] for v in per_class.values()), default=0)
     return {
         "rate": hits / total if total else float("nan"),
