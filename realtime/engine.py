@@ -479,7 +479,7 @@ class Engine:
     def _wait_for_mic(self, index: int, t_ns: int | None):
         """Yield 20 ms silence chunks on the clock until the microphone opens again; -> the stream
         index its first sample gets."""
-        from bodyformer.realtime.sources import Chunk, MicSource, rescan_devices
+        from bodyformer.realtime.sources import AudioSystemStuck, Chunk, MicSource, rescan_devices
 
         n = 320
         t_ns = self.clock.now_ns() if t_ns is None else t_ns
@@ -493,6 +493,8 @@ class Engine:
                     source.start()
                     self.source = source
                     return index
+                except AudioSystemStuck:
+                    raise                  # no reopening can work: stop, keep what was recorded
                 except UserError:
                     pass
             self.clock.sleep_until_ns(t_ns + n * 1_000_000_000 // 16000)

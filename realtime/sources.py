@@ -164,9 +164,24 @@ def resolve_device(device) -> dict:
     return info
 
 
+class AudioSystemStuck(UserError):
+    """PortAudio is stuck closing a vanished microphone's stream: this process cannot open another."""
+
+    def __init__(self):
+        super().__init__("the audio system is stuck closing the lost microphone's stream, so it cannot "
+                         "be opened again in this process; start bodyformer again once it is back.")
+
+
+_portaudio_stuck = False   # a stream's stop() never returned (its device vanished): see MicSource.stop
+
+
 def rescan_devices() -> None:
     """Make PortAudio enumerate the devices again (a microphone plugged back in, a sound server
-    restarted); harmless when it fails. No stream may be open."""
+    restarted); harmless when it fails. No stream may be open. Where a stream's close is stuck
+    inside PortAudio, re-initialising it would block this thread for good (Pa_Terminate waits for
+    that stream): AudioSystemStuck instead."""
+    if _portaudio_stuck:
+        raise AudioSystemStuck()
     sd = _sounddevice()
     try:
         sd._terminate()
@@ -389,6 +404,8 @@ class MicSource:
             closer.start()
             closer.join(timeout=2.0)
             if closer.is_alive():
+                global _portaudio_stuck
+                _portaudio_stuck = True
                 _skip_portaudio_teardown()
         if self._thread is not None:
             self._thread.join(timeout=2.0)

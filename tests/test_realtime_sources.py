@@ -148,3 +148,50 @@ def test_microphone_hears_a_pulseaudio_virtual_mic(pulse_audio, tmp_path):
     # heard after paplay was started (one monotonic clock across processes), within seconds
     heard_ns = capture_ns[0] + (lag - ref_onset) * 62_500  # when the clip's first sample was heard
     assert played_ns - 250_000_000 < heard_ns < played_ns + 3_000_000_000
+
+
+def test_a_stream_stuck_closing_makes_the_rescan_refuse_instead_of_hanging(monkeypatch):
+    """A vanished microphone whose stream.stop() never returns (seen with USB microphones pulled
+    out): MicSource.stop gives up after 2 s and remembers it; a later rescan (--reconnect) would
+    call Pa_Terminate, which waits for that stream for good, so it raises AudioSystemStuck (one
+    sentence) and never calls it."""
+    import threading
+
+    from bodyformer.realtime import sources
+
+    calls = []
+
+    class FakeSoundDevice:
+        _exit_handler = None
+
+        def _terminate(self):
+            calls.append("terminate")
+
+        def _initialize(self):
+            calls.append("initialize")
+
+    release = threading.Event()
+
+    class StuckStream:
+        def stop(self):
+            release.wait(30)
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(sources, "_sounddevice", lambda: FakeSoundDevice())
+    monkeypatch.setattr(sources, "_portaudio_stuck", False)
+    sources.rescan_devices()                                  # a healthy rescan re-initialises
+    assert calls == ["terminate", "initialize"]
+
+    mic = object.__new__(sources.MicSource)                  # no device needed for stop()
+    mic._stop, mic._stream, mic._thread = threading.Event(), StuckStream(), None
+    mic.stats, mic._n_callbacks = sources.MicStats(), 0
+    try:
+        mic.stop()
+        assert sources._portaudio_stuck
+        with pytest.raises(sources.AudioSystemStuck, match="start bodyformer again"):
+            sources.rescan_devices()
+        assert calls == ["terminate", "initialize"]           # Pa_Terminate not called again
+    finally:
+        release.set()
