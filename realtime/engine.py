@@ -134,16 +134,18 @@ class PoseOutputs:
     """Decoded pose -> the payloads of every output (pure, apart from holding the decoder)."""
 
     def __init__(self, ckpt):
-        from bodyformer.model.motion.humanoid import VRM_NAMES
+        from bodyformer.model.motion.humanoid import VRM_NAMES, bridge_upper_chest
         from bodyformer.model.pipeline import PoseDecoder
 
         self.decoder = PoseDecoder(ckpt.skeleton)
         self.retarget = self.decoder.retarget
         self.skeleton = self.decoder.skeleton
-        self.bones = list(self.retarget.bones)               # HumanBodyBones order (VMC)
-        self.vrm_names = [VRM_NAMES[b] for b in self.bones]
         rest = self.retarget.rest_positions_m()
-        self.rest_offsets_m = np.array([rest[b] for b in self.bones])
+        # HumanBodyBones order (VMC), with an UpperChest bridged in where the skeleton has none
+        self.bones, self.rest_offsets_m, self._bridge_at = bridge_upper_chest(
+            list(self.retarget.bones), self.retarget.parent_bone,
+            np.array([rest[b] for b in self.retarget.bones]))
+        self.vrm_names = [VRM_NAMES[b] for b in self.bones]
         self.moving_joint = self.decoder.joint_idx[0]           # the joint the pose translation moves
         self.rest_root_m = self.root_position(self.decoder.clip(np.asarray(ckpt.stats["pose_mean"],
                                                                            np.float64)[None]))
@@ -177,7 +179,9 @@ class PoseOutputs:
         from bodyformer.model.motion.rotations import matrix_to_quat
 
         clip = self.decoder.clip(pose_vector[None])
-        humanoid = self.retarget.normalized_matrix_stack(clip.local_rot[0])   # (B, 3, 3), self.bones order
+        humanoid = self.retarget.normalized_matrix_stack(clip.local_rot[0])   # (B, 3, 3), retarget order
+        if self._bridge_at is not None:                                        # the bridged UpperChest
+            humanoid = np.insert(humanoid, self._bridge_at, np.eye(3), axis=0)
         quats = matrix_to_quat(np.concatenate([clip.local_rot[0], humanoid]))  # one call: 20 fps, per pose
         return clip, self.root_position(clip), quats
 

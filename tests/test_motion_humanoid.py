@@ -195,3 +195,50 @@ def test_batched_bones_follow_the_per_bone_definition(which, bandai, trinity):
     one = rt.normalized_matrix_stack(local[5])                 # one pose, (J, 3, 3)
     assert np.array_equal(one, stack[5])
     assert not np.allclose(stack[0], stack[-1])                # the frames do differ
+
+
+def test_a_bridged_upper_chest_keeps_every_bone_where_it_was():
+    """The bundled (Bandai) skeleton has no UpperChest; VRoid avatars do, and a receiver that applies
+    bone positions would put Neck and the shoulders one UpperChest-length too high. With the bridge
+    (identity rotation, half the Chest-to-Neck offset, taken off Chest's children), forward
+    kinematics of what is sent puts every bone where the unbridged chain puts it."""
+    from bodyformer.model.checkpoint import default_checkpoint_path, load_checkpoint
+    from bodyformer.model.motion.humanoid import bridge_upper_chest
+    from bodyformer.model.motion.rotations import quat_to_matrix
+    from bodyformer.realtime.engine import PoseOutputs
+
+    outputs = PoseOutputs(load_checkpoint(default_checkpoint_path()))
+    retarget = outputs.retarget
+    assert "UpperChest" not in retarget.bones
+    assert outputs.bones[outputs.bones.index("Chest") + 1] == "UpperChest"
+    rest = retarget.rest_positions_m()
+    plain_bones = list(retarget.bones)
+    plain_offsets = np.array([rest[b] for b in plain_bones])
+    rng = np.random.default_rng(0)
+    vector = np.asarray(load_checkpoint(default_checkpoint_path()).stats["pose_mean"], np.float64)
+    vector = vector + 0.3 * rng.standard_normal(vector.shape)      # a pose far from the mean
+    _, _, quats = outputs.decode(vector)
+    bridged_R = quat_to_matrix(quats[outputs.n_joints:])
+    assert np.allclose(bridged_R[outputs.bones.index("UpperChest")], np.eye(3))
+    plain_R = np.delete(bridged_R, outputs.bones.index("UpperChest"), axis=0)
+    parent = dict(retarget.parent_bone, UpperChest="Chest")
+    for b in plain_bones:
+        if parent.get(b) == "Chest":
+            parent[b] = "UpperChest"
+
+    def world(bones, offsets, R, parents):
+        Rw, Pw = {}, {}
+        for b, off, r in zip(bones, offsets, R):
+            p = parents[b]
+            Rw[b] = r if p is None else Rw[p] @ r
+            Pw[b] = off if p is None else Pw[p] + Rw[p] @ off
+        return Pw
+
+    before = world(plain_bones, plain_offsets, plain_R, retarget.parent_bone)
+    after = world(outputs.bones, outputs.rest_offsets_m, bridged_R, parent)
+    for b in plain_bones:
+        np.testing.assert_allclose(after[b], before[b], atol=1e-9, err_msg=b)
+    assert abs(after["Neck"][1] - after["UpperChest"][1]) > 0.03      # not a zero-length bone
+
+    same = bridge_upper_chest(outputs.bones, parent, outputs.rest_offsets_m)   # has one: unchanged
+    assert same[0] == outputs.bones and same[2] is None

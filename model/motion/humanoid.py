@@ -404,3 +404,26 @@ class HumanoidRetarget:
         _, P = world_transforms(self.skeleton, local_rot, local_pos_m)
         return P[..., self.joint_of["Hips"], :]
 
+
+
+def bridge_upper_chest(bones: list[str], parent_bone: dict[str, str | None],
+                       rest_offsets_m: np.ndarray) -> tuple[list[str], np.ndarray, int | None]:
+    """A skeleton without UpperChest, sent to avatars that have one (VRoid models, every VRM 0.x rig
+    made by VRoid Studio): receivers that apply bone positions (EVMC4U by default) place Neck and the
+    shoulders relative to the avatar's UpperChest, so offsets measured from Chest put them one
+    UpperChest-length too high. The bridge adds UpperChest after Chest with an identity rotation, at
+    half the Chest-to-Neck offset, and takes that half off its children's offsets: the same world
+    positions and rotations, on either kind of avatar.
+
+    -> (bones, rest offsets (B', 3), the index where an identity rotation is to be inserted into
+    each pose's humanoid rotations, or None when nothing is bridged)."""
+    if "Chest" not in bones or "UpperChest" in bones or parent_bone.get("Neck") != "Chest":
+        return list(bones), np.asarray(rest_offsets_m), None
+    offsets = np.array(rest_offsets_m, dtype=np.float64)
+    upper = 0.5 * offsets[bones.index("Neck")]
+    for i, b in enumerate(bones):
+        if parent_bone.get(b) == "Chest":
+            offsets[i] = offsets[i] - upper
+    at = bones.index("Chest") + 1
+    return (bones[:at] + ["UpperChest"] + bones[at:],
+            np.concatenate([offsets[:at], upper[None], offsets[at:]]), at)
