@@ -212,8 +212,7 @@ class StreamingDecoder:
         self.self_caches = [None] * n
         self.memory = [None] * n
         self.memory_idx = torch.zeros(0, dtype=torch.long)
-        self.slopes = model.attention_slopes()       # None without the relative bias
-        self.masks = StepMasks(self.slopes, next(model.parameters()).device)
+        self.masks = StepMasks(model.attention_slopes(), next(model.parameters()).device)
         self.n_memory = 0                            # encoder states added so far
         self.n = 0                                   # poses decoded so far
 
@@ -247,7 +246,7 @@ class StreamingDecoder:
             cross = self.masks(p, 1, first_memory, len(self.memory_idx), None, None)
             keep_self = None
         self_mask = None                               # every cached pose is visible ...
-        if self.slopes is not None:                    # ... with its distance penalty
+        if self.masks.slopes is not None:              # ... with its distance penalty (relative bias)
             n_past = 0 if self.self_caches[0] is None else self.self_caches[0][0].shape[2]
             self_mask = self.masks(p, 1, p - n_past, n_past + 1, None, 0)
         for i, layer in enumerate(m.dec_layers):

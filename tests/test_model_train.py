@@ -129,9 +129,30 @@ def test_bad_caches_are_user_errors(tmp_path):
         TrainingData.load(tmp_path / "c")
 
 
+def test_a_meta_json_from_another_prepare_run_is_refused_by_the_pair_token(cache, tmp_path):
+    other = tmp_path / "other"
+    synthetic_data(seed=1).save(other)
+    (cache / "meta.json").write_bytes((other / "meta.json").read_bytes())   # same clip names and lengths
+    with pytest.raises(UserError, match=r"different `bodyformer prepare` runs") as err:
+        TrainingData.load(cache)
+    assert "\n" not in str(err.value)
+    TrainingData.load(other)                                                # its own pair loads
+
+
+def test_a_cache_from_before_the_pair_token_still_loads(cache):
+    meta = json.loads((cache / "meta.json").read_text())
+    del meta["pair_token"]
+    with np.load(cache / "data.npz") as z:
+        arrays = {k: z[k] for k in z.files if k != "pair_token"}
+    np.savez(cache / "data.npz", **arrays)
+    (cache / "meta.json").write_text(json.dumps(meta))
+    data = TrainingData.load(cache)
+    assert len(data.clips) == 4 and data.clips[0]["pose"].shape == (120, POSE_DIM)
+
+
 def test_a_truncated_or_damaged_cache_is_a_one_line_error_saying_to_prepare_again(cache):
     raw = (cache / "data.npz").read_bytes()
-    for damaged in (raw[: len(raw) // 2], raw[:-30], raw[:4000] + bytes(200) + raw[4200:]):
+    for damaged in (raw[: len(raw) // 2], raw[:-30], raw[:4000] + bytes(b ^ 0xFF for b in raw[4000:4200]) + raw[4200:]):
         (cache / "data.npz").write_bytes(damaged)
         with pytest.raises(UserError, match=r"data\.npz.*bodyformer prepare") as err:
             TrainingData.load(cache)

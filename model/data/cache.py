@@ -14,6 +14,8 @@
       pose_mean, pose_std      (D,)   float32  statistics of the training split
       speech_mean, speech_std  (59,)  float32
       pca_mean (N,), pca_components (32, N)  float32, optional (the word PCA, into the checkpoint)
+      pair_token  ()  str  the SHA-256 of every other array; meta.json's "pair_token" is the same
+                           string, so a data.npz read with another run's meta.json is refused
     A motion-only clip (has_speech false, e.g. mocap without audio) has no clip{i}_speech and
     is used by pretrain-motion only; its modes default to NS and t' to min(frame, 200). A
     speech-only clip (has_pose false) has no clip{i}_pose and serves pretrain-speech only.
@@ -23,6 +25,7 @@
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import zipfile
 from dataclasses import dataclass, field
@@ -40,6 +43,28 @@ STD_FLOOR = 1e-6
 # not 1: the model learns to output 0 there either way, and a std of 1 would turn its small output
 # noise into centimetres of jitter on the whole body.
 POSE_STD_FLOOR = 1e-3
+
+
+def arrays_token(arrays: dict) -> str:
+    """The SHA-256 (hex) of named arrays: names, dtypes, shapes and bytes, in name order."""
+    digest = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        digest.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        digest.update(memoryview(a).cast("B"))
+    return digest.hexdigest()
+
+
+def write_cache(cache_dir: Path, arrays: dict, meta: dict) -> None:
+    """Write CACHE/data.npz, then CACHE/meta.json, both carrying the arrays' pair token.
+
+    Each file is replaced whole (atomic_output); a run stopped between the two leaves a new
+    data.npz beside an old meta.json, which `TrainingData.load` then refuses by the token."""
+    token = arrays_token(arrays)
+    with atomic_output(Path(cache_dir) / "data.npz", "wb", suffix=".tmp.npz") as f:
+        np.savez(f, pair_token=np.array(token), **arrays)
+    with atomic_output(Path(cache_dir) / "meta.json") as f:
+        f.write(json.dumps({**meta, "pair_token": token}, indent=1))
 
 
 @dataclass
@@ -98,6 +123,10 @@ class TrainingData:
         try:
             arrays = np.load(npz_path, allow_pickle=False)
             files = set(arrays.files)
+            npz_token = str(arrays["pair_token"]) if "pair_token" in files else None
+            if npz_token != meta.get("pair_token"):      # both None: a cache from before the token
+                raise UserError(f"{npz_path} and {meta_path} come from different `bodyformer prepare` "
+                                f"runs; run it again to rebuild the cache.")
             clips = []
             for i, info in enumerate(meta.get("clips", [])):
                 if info.get("split", "train") not in splits:
@@ -158,10 +187,7 @@ class TrainingData:
                 "speech_dim": self.speech_dim, "mel_dim": 27, "pose_dim": self.pose_dim,
                 "clips": infos, "skeleton": self.skeleton, "keyword_classes": list(self.keyword_classes),
                 **(extra_meta or {})}
-        with atomic_output(cache_dir / "data.npz", "wb", suffix=".tmp.npz") as f:
-            np.savez(f, **arrays)
-        with atomic_output(cache_dir / "meta.json") as f:
-            f.write(json.dumps(meta, indent=1))
+        write_cache(cache_dir, arrays, meta)
 
 
 def _load_clip(arrays, files, i, info, npz_path, speech_view: str = "live") -> dict:

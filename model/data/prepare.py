@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bodyformer.model.data.cache import CACHE_FORMAT, CACHE_VERSION
+from bodyformer.model.data.cache import CACHE_FORMAT, CACHE_VERSION, write_cache
 from bodyformer.model.data.layouts import ClipFiles, detect_layout, list_clips
 from bodyformer.model.errors import UserError
 from bodyformer.model.files import atomic_output
@@ -247,11 +247,6 @@ def _atomic_savez(path: Path, **arrays) -> None:
         np.savez(f, **arrays)
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    with atomic_output(path, "w") as f:
-        f.write(text)
-
-
 def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_state=None,
             progress: bool = True, like=None) -> dict:
     """Build (or refresh) the cache in `out`; returns a summary dict. `like` (a Checkpoint): its
@@ -363,8 +358,7 @@ def prepare(dataset: Path, out: Path, *, force: bool = False, units_m=None, pca_
                       "far": f"clip{{i}}_speech_far (lookahead {FAR_LOOKAHEAD}, the same delays)",
                       "offline": "clip{i}_speech_offline (every word on the frames it spans)"},
     }
-    _atomic_savez(out / "data.npz", **arrays_out)
-    _atomic_write_text(out / "meta.json", json.dumps(meta, indent=1))
+    write_cache(out, arrays_out, meta)
     return {"clips": len(per_clip), "hours": meta["hours"], "frames": frames, "recomputed": recomputed}
 
 

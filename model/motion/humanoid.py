@@ -405,7 +405,6 @@ class HumanoidRetarget:
         return P[..., self.joint_of["Hips"], :]
 
 
-
 def bridge_upper_chest(bones: list[str], parent_bone: dict[str, str | None],
                        rest_offsets_m: np.ndarray) -> tuple[list[str], np.ndarray, int | None]:
     """A skeleton without UpperChest, sent to avatars that have one (VRoid models, every VRM 0.x rig

@@ -298,15 +298,19 @@ def viewer_problem(static_dir: Path) -> str | None:
     return None
 
 
+def _decoded_path(url_path: str) -> str:
+    """A request target's path, without its query or fragment, percent-decoded ("/%69ndex.html?x=1" -> "/index.html")."""
+    return urllib.parse.unquote(url_path.split("?", 1)[0].split("#", 1)[0])
+
+
 def _names_the_viewer_page(url_path: str) -> bool:
     """Whether a request's path asks for the viewer page ("/", "/index.html", "/%69ndex.html?x=1")."""
-    path = urllib.parse.unquote(url_path.split("?", 1)[0].split("#", 1)[0])
-    return path in ("/", "/" + VIEWER_PAGE)
+    return _decoded_path(url_path) in ("/", "/" + VIEWER_PAGE)
 
 
 def resolve_static_path(static_dir: Path, url_path: str) -> Path | None:
     """The regular file below `static_dir` that a URL path names, or None if it may not be served."""
-    path = urllib.parse.unquote(url_path.split("?", 1)[0].split("#", 1)[0])
+    path = _decoded_path(url_path)
     if not path.startswith("/") or "\\" in path or "\x00" in path:
         return None
     if path.endswith("/"):
