@@ -23,8 +23,8 @@ The StreamingGenerator is sans-I/O: feed it normalised speech frames, get normal
 Inputs and outputs are in the model's normalised space (speech and pose already divided by the
 checkpoint's statistics); de-normalising and I/O belong to the caller.
 
-eta (Decision 9): in streaming, eta is drawn from the prior at the first frame and at every NS->SS
-change (mode goes from 0 to non-zero), from one torch.Generator seeded with `seed`, in frame order.
+eta (Decision 9): in streaming, eta is drawn from the prior at the first frame and at every change
+from NS to speaking (mode goes from 0 to non-zero), from one torch.Generator seeded with `seed`, in frame order.
 The pose at frame t uses the eta of frame t. The offline mask draws once per clip.
 `variety` scales each draw's spread around the prior's mean (model/variety.py).
 

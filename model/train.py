@@ -20,8 +20,9 @@ Stages (`all` runs them in this order; `crossmodal` alone is the "w/o P" ablatio
 `--init CKPT` fine-tunes from a checkpoint's weights and config with fresh progress; `--mask` then
 changes its masks (a streaming model fine-tuned into the offline one), and `--motion-dropout` below
 1 makes a speech-only checkpoint read previous poses again.
-Every stage: AdamW (0.9, 0.999), weight decay 1e-2 on matrices, linear warm-up then cosine decay,
-its own optimizer; GPE start offset drawn per sequence in [0, 2^20) (Decision 3). Learning rates
+Every stage: AdamW (0.9, 0.999), weight decay 1e-2 on every 2-D parameter (the matrices and the
+learned sinusoid frequencies gpe/mpe.omega, as the bundled model was trained), linear warm-up then
+cosine decay, its own optimizer; GPE start offset drawn per sequence in [0, 2^20) (Decision 3). Learning rates
 default to the paper's (1e-4 pre-training, 1e-5 cross-modal); --lr sets all stages.
 An epoch is one pass over the stage's crops (windows of --seq-frames, hop half of that, jittered).
 
@@ -211,7 +212,7 @@ def motion_dropout(step: int, warmup: int, end: float = DROPOUT_END) -> float:
 
 
 def _param_groups(model, weight_decay: float):
-    """AdamW groups: matrices decay, the rest not; the keyword spotter (a small network that starts
+    """AdamW groups: 2-D parameters decay (matrices and the (1|3, 64) omega frequencies), the rest not; the keyword spotter (a small network that starts
     from scratch inside a fine-tune) learns at KEYWORD_LR_SCALE times the rate ("lr_scale")."""
     spotter = {id(p) for p in model.keyword_spotter.parameters()} if model.keyword_spotter is not None else set()
     main = [p for p in model.parameters() if id(p) not in spotter]

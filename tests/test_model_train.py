@@ -435,6 +435,22 @@ def test_word_dropout_removes_every_word_of_some_crops_and_keeps_the_audio():
     assert gone > 0 and kept > 0
 
 
+def test_word_noise_leaves_a_dropped_crop_without_a_trace_of_its_words():
+    data = synthetic_data(n_clips=2)
+    both = crop_mod.crop_dataset(data, data.clips, 48, seed=3, word_dropout=0.5, word_sigma=0.5)
+    noise_only = crop_mod.crop_dataset(data, data.clips, 48, seed=3, word_sigma=0.5)
+    no_word = -data.speech_mean[27:] / data.speech_std[27:]
+    gone = noised = 0
+    for i in range(len(both)):
+        words = both[i]["speech"][:, 27:]
+        if np.allclose(words, no_word):                  # dropped: every frame alike, noise or not
+            gone += 1
+        else:
+            noised += 1
+            np.testing.assert_array_equal(both[i]["speech"], noise_only[i]["speech"])
+    assert gone > 0 and noised > 0
+
+
 def test_a_word_dropout_outside_0_to_1_is_a_one_line_error(cache, tiny_config, tmp_path):
     with pytest.raises(UserError, match="word-dropout"):
         train_mod.run(make_args(cache, tmp_path / "run", config=tiny_config, stage="crossmodal", steps=1,

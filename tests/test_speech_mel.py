@@ -56,10 +56,13 @@ def test_causal_window_ends_at_frame_end():
     a, b = log_mel(x), log_mel(y)
     np.testing.assert_array_equal(a[:5], b[:5])
     assert np.abs(a[5] - b[5]).max() > 0.1
-    z = x.copy()
-    z[:3000 - 1024] = 0  # frame 3 (ending at sample 3200) reaches back 1024 samples, to 2176
-    np.testing.assert_array_equal(log_mel(z)[3:], a[3:])
-    assert np.abs(log_mel(z)[2] - a[2]).max() > 0.1
+    # frame 3 ends at sample 3200 and reaches back 1024 samples, to 2176 (Hann weight 0 there, so the
+    # first sample it hears is 2177): a loud click at 2175 leaves it alone, one at 2177 does not
+    before, inside = x.copy(), x.copy()
+    before[2175] = inside[2177] = 1e4
+    np.testing.assert_array_equal(log_mel(before)[3:], a[3:])
+    assert np.abs(log_mel(before)[2] - a[2]).max() > 0.1
+    assert np.abs(log_mel(inside)[3] - a[3]).max() > 1e-3
 
 
 def test_silence_floor_and_tone_band():

@@ -174,14 +174,16 @@ def crop_dataset(data: TrainingData, clips: list, seq_frames: int, seed: int, au
                 if c.get("speech_far") is not None:     # same (augmented) audio, the far word view
                     far = speech.copy()
                     far[:n, 27:] = (c["speech_far"][s:e, 27:] - data.speech_mean[27:]) / data.speech_std[27:]
-                if word_dropout > 0 and np.random.default_rng([seed, self.epoch, idx, 13]).random() < word_dropout:
+                dropped = word_dropout > 0 and \
+                    np.random.default_rng([seed, self.epoch, idx, 13]).random() < word_dropout
+                if dropped:
                     # no recognised word reaches this crop (as at 50 ms lookahead, where words come late):
                     # the words' raw features are zero, as on frames without a word
                     no_word = -data.speech_mean[27:] / data.speech_std[27:]
                     speech[:n, 27:] = no_word
                     if far is not None:
                         far[:n, 27:] = no_word
-                if word_sigma > 0:
+                if word_sigma > 0 and not dropped:     # noise on dropped words would show where they were
                     present = np.any(raw[:, 27:] != 0, axis=1)
                     noisy = word_noise(speech[:n, 27:], word_sigma, np.random.default_rng([seed, self.epoch, idx, 11]))
                     speech[:n, 27:][present] = noisy[present]
