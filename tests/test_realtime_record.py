@@ -94,6 +94,78 @@ def test_jsonl_log_lines(tmp_path):
     assert all(json.loads(line) for line in path.read_text().splitlines())
 
 
+def test_jsonl_log_writes_the_rest_of_a_line_a_short_write_left(tmp_path, monkeypatch):
+    import bodyformer.realtime.outputs.log as log_module
+
+    real_write = os.write
+    path = tmp_path / "short.jsonl"
+    with JsonlLog(path) as log:
+        # a write that takes at most 7 bytes at a time (a pipe, a signal, a filesystem near full)
+        monkeypatch.setattr(log_module.os, "write",
+                            lambda fd, data: real_write(fd, bytes(data[:7])) if fd == log._fd else real_write(fd, data))
+        for k in range(5):
+            log.write_frame(k, 1_000_000_000 + k, 1_150_000_000 + k, "SS", False)
+        monkeypatch.undo()
+        assert log.lines == 5
+    assert [r["frame"] for r in read_jsonl(path)] == list(range(5))
+
+
+_FULL_DISK = r"""
+import resource, signal, sys
+from bodyformer.model.errors import UserError
+from bodyformer.realtime.outputs.log import JsonlLog
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (1000, resource.RLIM_INFINITY))   # a disk full at 1,000 bytes
+log = JsonlLog(sys.argv[1])
+try:
+    for k in range(100):
+        log.write_frame(k, 10**18 + k, 10**18 + k + 150_000_000, "SS", False)
+except UserError as exc:
+    print(exc)
+log.close()
+"""
+
+
+def test_a_full_disk_leaves_the_jsonl_log_whole_lines_and_says_how_many(tmp_path):
+    path = tmp_path / "full.jsonl"
+    proc = subprocess.run([sys.executable, "-c", _FULL_DISK, str(path)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    text = path.read_text()
+    assert text.endswith("\n") and 0 < len(text) <= 1000       # no half line at the end
+    recs = read_jsonl(path)                                       # every line parses
+    assert [r["frame"] for r in recs] == list(range(len(recs)))
+    assert f"it keeps its first {len(recs)} lines." in proc.stdout, proc.stdout
+
+
+def test_a_failed_write_after_a_short_one_cuts_the_log_back_to_its_whole_lines(tmp_path, monkeypatch):
+    import errno
+
+    import bodyformer.realtime.outputs.log as log_module
+    from bodyformer.model.errors import UserError
+
+    real_write = os.write
+    path = tmp_path / "cut.jsonl"
+    log = JsonlLog(path)
+    log.write_frame(0, 1, 2)
+    calls = []
+
+    def half_then_full(fd, data):
+        if fd != log._fd:
+            return real_write(fd, data)
+        calls.append(len(data))
+        if len(calls) == 1:
+            return real_write(fd, bytes(data[: len(data) // 2]))
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    monkeypatch.setattr(log_module.os, "write", half_then_full)
+    with pytest.raises(UserError, match="it keeps its first 1 lines"):
+        log.write_frame(1, 3, 4)
+    monkeypatch.undo()
+    log.close()
+    assert len(calls) == 2 and log.lines == 1
+    assert [r["frame"] for r in read_jsonl(path)] == [0] and path.read_text().count("\n") == 1
+
+
 def test_recorder_takes_pose_vectors_for_a_skeleton(tmp_path):
     from bodyformer.model.motion.skeleton import skeleton_from_bvh
 

@@ -1,8 +1,9 @@
 """`--log OUT.jsonl`: one JSON object per output frame, every line complete.
 
-Each record is written with a single ``os.write`` of a whole line to a file opened for appending,
-so the file is flushed line by line and a crash can leave no half line. Fields (the contract,
-shared with ``bench``):
+Each record is written as a whole line, straight to a file opened for appending (``os.write``,
+repeated until every byte is written, since a full disk or a file-size limit can write a part), so
+the file is flushed line by line. A write that fails part way cuts the file back to its last whole
+line, and the error says how many lines it keeps. Fields (the contract, shared with ``bench``):
 
     {"frame": k, "pts_ns": ..., "sent_ns": ..., "latency_ms": (sent_ns - pts_ns) / 1e6,
      "mode": "NS|SS|LS", "underrun": false, ...extra fields given by the caller}
@@ -11,6 +12,7 @@ Times are CLOCK_MONOTONIC nanoseconds (integers); ``latency_ms`` is rounded to m
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
 from pathlib import Path
@@ -46,15 +48,40 @@ class JsonlLog:
         except OSError as exc:
             raise UserError(f"{self.path}: cannot write the log ({exc.strerror}); check the folder.") from None
         self.lines = 0
+        self._size = 0          # bytes of the whole lines written: the file's length
 
     def write(self, record: dict) -> None:
-        line = json.dumps(record, separators=(",", ":"), default=_plain) + "\n"
+        data = (json.dumps(record, separators=(",", ":"), default=_plain) + "\n").encode("utf-8")
+        view, done = memoryview(data), 0
         try:
-            os.write(self._fd, line.encode("utf-8"))
-        except OSError as exc:      # a full disk: the lines before are whole
-            raise UserError(f"{self.path}: cannot write the log any more ({exc.strerror}); it keeps "
-                            f"its first {self.lines} lines.") from None
+            while done < len(data):     # a full disk or a file-size limit writes only a part
+                n = os.write(self._fd, view[done:])
+                if n <= 0:
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                done += n
+        except OSError as exc:
+            whole = self._cut_back(done)
+            if whole:
+                raise UserError(f"{self.path}: cannot write the log any more ({exc.strerror}); it keeps "
+                                f"its first {self.lines} lines.") from None
+            raise UserError(f"{self.path}: cannot write the log any more ({exc.strerror}); it keeps its "
+                            f"first {self.lines} lines and a part of the next one, which a reader must "
+                            f"skip.") from None
+        except BaseException:           # a second Ctrl-C mid-write: no half line either
+            self._cut_back(done)
+            raise
         self.lines += 1
+        self._size += len(data)
+
+    def _cut_back(self, written: int) -> bool:
+        """Remove the part of a line a failed write left; True when the file holds whole lines only."""
+        if not written:
+            return True
+        try:
+            os.ftruncate(self._fd, self._size)
+        except OSError:
+            return False
+        return True
 
     def write_frame(self, frame: int, pts_ns: int, sent_ns: int, mode: str = "NS",
                     underrun: bool = False, **extra) -> None:
