@@ -294,9 +294,16 @@ class StreamingGenerator:
         return self.push_chunk(np.asarray(speech_t, dtype=np.float32)[None], [mode_t], [tprime_t])
 
     def push_chunk(self, speech, modes, tprime) -> list[tuple[int, np.ndarray]]:
-        """C frames at once (the same numbers as C calls of push)."""
+        """C frames at once (the same numbers as C calls of push): speech (C, 59), modes (C,),
+        tprime (C,). A chunk of no frames returns no poses; lengths that disagree are a ValueError."""
         modes = [int(m) for m in np.asarray(modes).reshape(-1)]
         tprime = [int(t) for t in np.asarray(tprime).reshape(-1)]
+        shape = np.shape(speech)
+        if len(shape) != 2 or shape[0] != len(modes) or len(tprime) != len(modes):
+            raise ValueError(f"push_chunk needs speech of shape (C, features) and C modes and C t' "
+                             f"values; got speech {tuple(shape)}, {len(modes)} modes, {len(tprime)} t'")
+        if not modes:
+            return []
         with torch.no_grad():
             for mode, tp in zip(modes, tprime):
                 if self.prev_mode is None or (self.prev_mode == 0 and mode != 0):

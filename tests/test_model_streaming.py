@@ -171,6 +171,32 @@ def test_streaming_generator_equals_generate(chunk, relative_bias):
     assert len(g.decoder.memory_idx) <= W + L
 
 
+@pytest.mark.parametrize("keywords", [False, True])
+def test_an_empty_chunk_gives_no_poses_and_changes_nothing(keywords):
+    m = tiny_model(relative_bias=True, n_keyword_classes=6 if keywords else 0)
+    T, L = 12, 1
+    speech, modes, tprime = inputs(T)
+    ref = StreamingGenerator(m, lookahead_frames=L, seed=3)
+    want = ref.push_chunk(speech[:5], modes[:5], tprime[:5]) + ref.push_chunk(speech[5:], modes[5:], tprime[5:])
+    want += ref.finish()
+    g = StreamingGenerator(m, lookahead_frames=L, seed=3)
+    empty = (np.zeros((0, 59), np.float32), np.zeros(0, np.int64), np.zeros(0, np.int64))
+    assert g.push_chunk(*empty) == []                 # before the first frame
+    got = g.push_chunk(speech[:5], modes[:5], tprime[:5])
+    assert g.push_chunk(*empty) == [] and g.push_chunk(np.zeros((0, 59), np.float32), [], []) == []
+    got += g.push_chunk(speech[5:], modes[5:], tprime[5:]) + g.finish()
+    assert [i for i, _ in got] == [i for i, _ in want] == list(range(T))
+    assert np.array_equal(np.stack([p for _, p in got]), np.stack([p for _, p in want]))
+
+
+@pytest.mark.parametrize("speech_frames, n_modes, n_tprime", [(4, 3, 4), (4, 4, 3), (3, 4, 4), (0, 1, 1)])
+def test_a_chunk_whose_lengths_disagree_is_a_value_error(speech_frames, n_modes, n_tprime):
+    g = StreamingGenerator(tiny_model(), lookahead_frames=1)
+    with pytest.raises(ValueError, match="push_chunk needs speech of shape"):
+        g.push_chunk(np.zeros((speech_frames, 59), np.float32), [1] * n_modes, [0] * n_tprime)
+    assert g.n_in == 0 and not g.pending               # nothing was taken in
+
+
 def test_streaming_mask_ignores_the_future_beyond_lookahead_offline_does_not():
     T, L, cut = 40, 2, 25
     speech, modes, tprime = inputs(T)
