@@ -87,6 +87,7 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.options import add_seed_argument
 from bodyformer.model.variety import DEFAULT_VARIETY, add_variety_argument, check_variety
 
 FPS = 20
@@ -102,7 +103,8 @@ def add_arguments(parser) -> None:
                         choices=("clean", "noise30", "noise10", "noise5", "reverb", "telephone", "laptop"),
                         help="degrade the test audio first: pink noise at 30/10/5 dB SNR, a 0.5 s RT60 room, "
                              "a telephone band or a laptop microphone (default clean)")
-    parser.add_argument("--condition-seed", type=int, default=0, help="seed of the degradation (default 0)")
+    add_seed_argument(parser, 0, help="seed of the degradation, 0 to 2^64 - 1 (default 0)",
+                      flag="--condition-seed")
     parser.add_argument("--data", required=True, help="dataset folder (wav/ bvh/ tsv/ + manifest.json with splits)")
     parser.add_argument("--split", default="test", help="which split to evaluate (default test)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")

@@ -7,14 +7,22 @@ creates its file with mode 0600 whatever the umask; the finished file gets 0666 
 `open()` would create it (a file written over keeps its mode, as with `open()`), so a corpus or a
 checkpoint made here is readable by whoever may read its folder. Where the filesystem refuses modes
 (vfat/exFAT USB drives say EPERM), the file is written all the same with the mode it has there.
+
+JSON summaries and reports are written by `json_text` / `write_json_atomic`: standard JSON, with
+null where a number is NaN or infinite (an empty percentile). `check_writable_file` tells, before a
+long run, whether its output file could be written at all.
 """
 from __future__ import annotations
 
+import json
+import math
 import os
 import stat
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
+
+from bodyformer.model.errors import UserError
 
 
 def _umask() -> int:
@@ -69,3 +77,53 @@ def atomic_output(path, mode: str = "w", *, fsync: bool = False, suffix: str = "
         except OSError:
             pass
         raise
+
+
+def plain_json(value):
+    """`value` with every float that JSON cannot hold (NaN, ±inf) replaced by None, numpy numbers
+    and arrays made plain and tuples made lists: what `json_text` writes."""
+    if type(value).__module__ == "numpy" and hasattr(value, "tolist"):
+        value = value.tolist()
+    if isinstance(value, dict):
+        return {k: plain_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain_json(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def json_text(data, indent: int | None = 1) -> str:
+    """Standard JSON of a summary or report: an empty percentile (NaN) is null, never a bare `NaN`
+    that JSON.parse and most readers refuse. Every summary, report and progress file goes through it."""
+    return json.dumps(plain_json(data), indent=indent, allow_nan=False)
+
+
+def write_json_atomic(path, data) -> None:
+    """`json_text(data)` written whole to `path` (its folder made if missing)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_output(path) as f:
+        f.write(json_text(data))
+
+
+def check_writable_file(path, flag: str) -> Path:
+    """`path` if a file can be written there (folders that are missing would be made), else a
+    one-sentence UserError naming `flag`. Asked before a run, so that it does not fail at its end;
+    it leaves nothing behind (a probe file in the nearest existing folder, removed at once)."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{flag} {path} is a folder; give the name of a file to write")
+    existing = path.parent
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UserError(f"{flag} {path}: {existing} is a file, not a folder; give a path in a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=existing)
+    except OSError as exc:
+        raise UserError(f"{flag} {path}: cannot write in {existing} ({exc.strerror}); give a path in a "
+                        f"folder you can write to") from None
+    os.close(fd)
+    os.unlink(probe)
+    return path

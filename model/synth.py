@@ -20,6 +20,7 @@ import numpy as np
 
 from bodyformer.model.errors import UserError
 from bodyformer.model.files import atomic_output
+from bodyformer.model.options import add_seed_argument
 from bodyformer.model.variety import DEFAULT_VARIETY, add_variety_argument, check_variety
 
 CHUNK_SAMPLES = 800
@@ -38,7 +39,7 @@ def add_arguments(parser) -> None:
                       help="the live, causal path (default for streaming checkpoints)")
     mode.add_argument("--offline", dest="mask", action="store_const", const="offline",
                       help="whole-clip bidirectional pass (needs an offline-trained checkpoint)")
-    parser.add_argument("--seed", type=int, default=0, help="variation seed (default 0)")
+    add_seed_argument(parser)
     add_variety_argument(parser)
     parser.add_argument("--checkpoint", help="model file (default: the bundled checkpoint)")
     parser.add_argument("--lookahead-ms", type=int, default=50, help="streaming lookahead (default 50)")

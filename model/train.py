@@ -54,6 +54,7 @@ from bodyformer.model.data.cache import TrainingData
 from bodyformer.model.data.crops import crop_dataset, keyword_data_sources
 from bodyformer.model.errors import UserError
 from bodyformer.model.files import atomic_output
+from bodyformer.model.options import add_seed_argument
 
 STAGES = ("pretrain-speech", "pretrain-motion", "crossmodal")
 STAGE_LR = {"pretrain-speech": 1e-4, "pretrain-motion": 1e-4, "crossmodal": 1e-5}
@@ -255,7 +256,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--warmup", type=float, default=0.05,
                         help="warm-up: a fraction of a stage's steps (< 1) or a number of steps")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N")
-    parser.add_argument("--seed", type=int, default=0)
+    add_seed_argument(parser, help="random seed, 0 to 2^64 - 1 (default 0)")
     parser.add_argument("--augment", type=float, default=0.0, metavar="P",
                         help="augment the speech features of a share P of training crops on the fly "
                              "(rooms, noise, devices, gain in the mel domain: model/augment.py); default 0")

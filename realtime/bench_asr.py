@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.files import json_text
 from bodyformer.realtime.process_stats import machine_info, rss_peak_mb
 
 SAMPLE_RATE_HZ = 16000
@@ -78,7 +79,7 @@ def run_asr(args) -> int:
         conditions=[c.strip() for c in args.conditions.split(",") if c.strip()],
         max_clips=args.clips, checkpoint=args.checkpoint, semantics=not args.no_semantics)
     if args.json:
-        print(json.dumps(result, indent=1))
+        print(json_text(result))
     else:
         print(format_table(result))
     return 0

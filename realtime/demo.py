@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from bodyformer.model.errors import UserError
 from bodyformer.realtime.engine import LiveOptions
 from bodyformer.realtime.live import run_engine
 
@@ -24,12 +25,25 @@ def add_arguments(parser) -> None:
                         help="speech recogniser (default auto: Whisper when installed, else pocketsphinx)")
 
 
+def output_folder(out) -> Path:
+    """The --out folder, made if missing, or a one-sentence UserError (a file there, no permission)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file; --out is the folder for demo.bvh, demo.jsonl and "
+                        f"summary.json, so give a folder (it is made if missing)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--out {out}: cannot make the folder ({exc.strerror}); give a folder you can "
+                        f"write to") from None
+    return out
+
+
 def run(args) -> int:
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(args.out)
     opts = LiveOptions(input=str(DEMO_CLIP), loop=args.loop, ws=args.ws, vmc=args.vmc, fps=args.fps,
                        checkpoint=args.checkpoint, asr=args.asr, record=str(out / "demo.bvh"),
                        log=str(out / "demo.jsonl"))
-    run_engine(opts, out / "summary.json")
+    run_engine(opts, out / "summary.json", summary_flag="--out")
     print(f"wrote {out / 'demo.bvh'}, {out / 'demo.jsonl'} and {out / 'summary.json'}")
     return 0

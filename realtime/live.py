@@ -7,6 +7,9 @@ import signal
 import sys
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.files import check_writable_file, write_json_atomic
+from bodyformer.model.options import (add_seed_argument, check_positive_seconds, check_seed,
+                                      positive_seconds_type)
 from bodyformer.model.variety import add_variety_argument
 from bodyformer.realtime.engine import (DEFAULT_DELAY_MS, DELAY_OVER_LOOKAHEAD_MS, Engine, LiveOptions,
                                         format_summary, print_err)
@@ -19,7 +22,8 @@ def add_arguments(parser) -> None:
     src.add_argument("--list-devices", action="store_true", help="list microphones and exit")
     src.add_argument("--fast", action="store_true", help="replay the WAV as fast as possible (no schedule)")
     src.add_argument("--loop", action="store_true", help="replay the WAV again and again")
-    src.add_argument("--duration-s", type=float, help="stop after this many seconds of audio")
+    src.add_argument("--duration-s", type=positive_seconds_type("--duration-s"),
+                     help="stop after this many seconds of audio")
     src.add_argument("--reconnect", action="store_true",
                      help="if the microphone goes away, wait for it and resume (the avatar idles "
                           "meanwhile) instead of stopping with exit status 2")
@@ -36,7 +40,7 @@ def add_arguments(parser) -> None:
     model.add_argument("--checkpoint", help="model file (default: the bundled checkpoint)")
     model.add_argument("--lookahead-ms", type=int, default=50,
                        help="future audio the model may hear, a multiple of 50 (default 50)")
-    model.add_argument("--seed", type=int, default=0, help="variation seed (default 0)")
+    add_seed_argument(model)
     add_variety_argument(model)
     model.add_argument("--threads", type=int, default=1, help="torch threads for the model (default 1)")
     out = parser.add_argument_group("outputs")
@@ -129,7 +133,15 @@ def stop_handler(engine, quiet: bool = False):
     return handle
 
 
-def run_engine(opts: LiveOptions, summary_json=None) -> dict:
+def run_engine(opts: LiveOptions, summary_json=None, summary_flag: str = "--summary-json") -> dict:
+    """Run the engine to its end and print its summary; `summary_json` also gets it as JSON (errors
+    name it as `summary_flag`). What could only fail at the end is checked first: a summary file that
+    cannot be written, a seed or a duration no run can use (one sentence each)."""
+    check_seed(opts.seed)
+    if opts.duration_s is not None:
+        check_positive_seconds(opts.duration_s, "--duration-s")
+    if summary_json:
+        check_writable_file(summary_json, summary_flag)
     if opts.token is None:     # a server reachable from the network never runs without a token
         opts.token = access_token(opts.ws, None)
     engine = Engine(opts)
@@ -162,10 +174,13 @@ def run_engine(opts: LiveOptions, summary_json=None) -> dict:
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
+    print(format_summary(summary), flush=True)    # first: a summary file that fails still leaves it
     if summary_json:
-        from bodyformer.realtime.engine import write_json_atomic
-        write_json_atomic(summary_json, summary)
-    print(format_summary(summary))
+        try:
+            write_json_atomic(summary_json, summary)
+        except OSError as exc:
+            raise UserError(f"{summary_flag} {summary_json}: cannot write the summary "
+                            f"({exc.strerror or exc}); it is printed above") from None
     return summary
 
 

@@ -81,3 +81,37 @@ def test_the_project_writers_give_readable_files(tmp_path, umask_022):
     assert read_wav(tmp_path / "a.wav")[0].shape == (1600,)
     assert [w.text for w in read_transcript(tmp_path / "a.tsv")] == ["hello"]
     assert read_bvh(tmp_path / "a.bvh").num_frames == bvh.num_frames
+
+
+def test_json_text_writes_null_for_what_json_cannot_hold(tmp_path):
+    import json
+
+    from bodyformer.model.files import json_text, write_json_atomic
+
+    nan = float("nan")
+    data = {"p50": nan, "inf": float("-inf"), "f32": np.float32(nan), "i": np.int64(3), "ok": 1.25,
+            "arr": np.array([1.0, nan]), "t": (nan, 2), "deep": [{"x": nan}], "s": "NaN"}
+    want = {"p50": None, "inf": None, "f32": None, "i": 3, "ok": 1.25, "arr": [1.0, None], "t": [None, 2],
+            "deep": [{"x": None}], "s": "NaN"}
+
+    def refuse(name):
+        raise AssertionError(f"{name} in the JSON")
+    assert json.loads(json_text(data), parse_constant=refuse) == want
+    write_json_atomic(tmp_path / "new" / "s.json", data)               # its folder is made
+    assert json.loads((tmp_path / "new" / "s.json").read_text(), parse_constant=refuse) == want
+
+
+def test_check_writable_file_says_in_one_sentence_why_not_and_leaves_nothing(tmp_path):
+    from bodyformer.model.errors import UserError
+    from bodyformer.model.files import check_writable_file
+
+    assert check_writable_file(tmp_path / "s.json", "--out-file") == tmp_path / "s.json"
+    assert check_writable_file(tmp_path / "a" / "b" / "s.json", "--out-file")     # folders it would make
+    assert sorted(tmp_path.iterdir()) == []                                      # no probe, no folder left
+    (tmp_path / "f").write_text("x")
+    for path, needle in ((tmp_path, "is a folder"), (tmp_path / "f" / "s.json", "is a file, not a folder"),
+                         (tmp_path / "f" / "a" / "s.json", "is a file, not a folder"),
+                         ("/proc/bodyformer-probe.json", "cannot write in /proc")):
+        with pytest.raises(UserError, match=needle) as exc:
+            check_writable_file(path, "--out-file")
+        assert str(exc.value).startswith(f"--out-file {path}") and "\n" not in str(exc.value)

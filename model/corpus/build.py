@@ -60,6 +60,7 @@ from bodyformer.model.corpus.units import (GestureUnit, StillStretch, extract_st
                                            unit_speed)
 from bodyformer.model.errors import UserError
 from bodyformer.model.files import atomic_output
+from bodyformer.model.options import add_seed_argument
 
 SAMPLE_RATE_HZ = 16000
 SAMPLES_PER_FRAME = SAMPLE_RATE_HZ // FPS
@@ -99,7 +100,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(searched recursively), e.g. ../shared/data/bandai-namco")
     parser.add_argument("--out", required=True, type=Path, help="dataset folder to write (wav/ bvh/ tsv/)")
     parser.add_argument("--hours", type=float, default=1.0, help="total duration to make (default 1.0)")
-    parser.add_argument("--seed", type=int, default=1, help="random seed; the same seed gives the same files")
+    add_seed_argument(parser, 1, help="random seed, 0 to 2^64 - 1; the same seed gives the same files")
     parser.add_argument("--clips", type=int, default=None, help="make exactly N clips (overrides --hours)")
     parser.add_argument("--extra-train-hours", type=float, default=0.0, metavar="H",
                         help="after the clips of --hours/--clips, about H hours more of training clips (training "

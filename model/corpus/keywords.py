@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.options import add_seed_argument
 from bodyformer.model.speech.audio import SAMPLE_RATE_HZ
 
 CARRIERS_PER_CLIP = 8
@@ -46,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the paired corpus (made by `corpus build`) whose training voices and text to use")
     parser.add_argument("--out", required=True, type=Path, help="dataset folder to write (wav/ tsv/)")
     parser.add_argument("--clips", type=int, default=400, help="clips to make (default 400, about 2 h)")
-    parser.add_argument("--seed", type=int, default=1, help="random seed; the same seed gives the same files")
+    add_seed_argument(parser, 1, help="random seed, 0 to 2^64 - 1; the same seed gives the same files")
 
 
 def training_material(manifest: dict, lexicon_words: set[str]) -> tuple[list[str], list[str]]:
