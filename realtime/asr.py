@@ -25,7 +25,6 @@ Contract:
 """
 from __future__ import annotations
 
-import bisect
 import json
 import logging
 import threading
@@ -39,7 +38,7 @@ import numpy as np
 from bodyformer.model.errors import UserError
 from bodyformer.model.speech.audio import SAMPLE_RATE_HZ
 from bodyformer.model.speech.recognize import clean_word
-from bodyformer.realtime.clock import NS_PER_S, MonotonicClock
+from bodyformer.realtime.clock import NS_PER_S, MonotonicClock, SampleTimeline
 
 log = logging.getLogger("bodyformer.realtime.asr")
 
@@ -119,24 +118,6 @@ class LocalAgreement:
 
 
 # -- backends ------------------------------------------------------------------------------------
-class _Timeline:
-    """Backend stream sample index -> capture time, through the chunks fed (gaps allowed)."""
-
-    def __init__(self, keep_chunks: int = 12000):
-        self._starts: deque[int] = deque(maxlen=keep_chunks)
-        self._times: deque[int] = deque(maxlen=keep_chunks)
-
-    def add(self, sample_index: int, capture_ns: int) -> None:
-        self._starts.append(sample_index)
-        self._times.append(capture_ns)
-
-    def to_ns(self, sample: float) -> int:
-        if not self._starts:
-            return 0
-        i = max(0, bisect.bisect_right(self._starts, sample) - 1)
-        return int(self._times[i] + (sample - self._starts[i]) * NS_PER_S / SAMPLE_RATE_HZ)
-
-
 def _to_pcm16(audio: np.ndarray) -> bytes:
     a = np.clip(np.asarray(audio, dtype=np.float32).reshape(-1), -1.0, 1.0)
     return np.round(a * 32767.0).astype("<i2").tobytes()
@@ -152,7 +133,7 @@ class AsrBackend:
     def __init__(self, clock=None, partial_interval_s: float = 0.1, hold_back: int = 1):
         self.clock = clock or MonotonicClock()
         self._partial_every = int(partial_interval_s * SAMPLE_RATE_HZ)
-        self._timeline = _Timeline()
+        self._timeline = SampleTimeline()
         self._stab = LocalAgreement(2, hold_back)
         self.samples_fed = 0
         self._last_final_end_ns: int | None = None

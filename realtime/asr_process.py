@@ -14,7 +14,8 @@ timestamps are the parent's):
                       ("stats", processed_s, dropped_s, errors, last_error)
 
 The child starts in the background (the first poses do not wait for it); a recogniser that cannot
-start (a bad --vosk-model, say) is a UserError at the next `poll`. `submit` never blocks: when the child falls more than `max_backlog_s` behind, the oldest audio is
+start (a bad --vosk-model, say) is a UserError at the next `poll`; a child that dies later (killed,
+crashed) sets `ended`, and a parent that dies makes the child end within PARENT_CHECK_S. `submit` never blocks: when the child falls more than `max_backlog_s` behind, the oldest audio is
 dropped in the child (AsrWorker's policy) and a full queue drops the chunk here; both are counted.
 """
 from __future__ import annotations
@@ -70,6 +71,9 @@ def _no_named_semaphores_for_progress_bars() -> None:
 # niceness 10 against 21 at 0, p99 latency 156 against 159 ms, every word still recognised
 # (docs/RESULTS.md, "The recogniser at a lower priority").
 ASR_NICENESS = 10
+# How often the child, waiting for audio, checks that its parent is still there (a parent killed
+# by SIGKILL sends no "stop"; the child is then re-parented and ends).
+PARENT_CHECK_S = 1.0
 
 
 def _yield_the_cpu() -> None:
@@ -101,6 +105,7 @@ def _child(name, vosk_model, whisper_model, pca_state, inbox, outbox, max_backlo
     # Ctrl-C reaches the whole process group: the parent stops this process with ("stop",) and
     # collects its last words; a KeyboardInterrupt here would print a traceback and lose them
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    parent_pid = os.getppid()
     _yield_the_cpu()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
@@ -137,7 +142,13 @@ def _child(name, vosk_model, whisper_model, pca_state, inbox, outbox, max_backlo
     worker = AsrWorker(backend, max_backlog_s=max_backlog_s, on_events=on_events).start()
     outbox.put(("ready", empty))
     while True:
-        msg = inbox.get()
+        try:
+            msg = inbox.get(timeout=PARENT_CHECK_S)
+        except queue.Empty:
+            if os.getppid() != parent_pid:      # the parent was killed (SIGKILL): nobody will say stop
+                outbox.cancel_join_thread()
+                break
+            continue
         if msg[0] == "stop":
             break
         worker.submit(msg[1], msg[2])
@@ -190,6 +201,7 @@ class ProcessAsr:
         self._stopped = False
         self.error: str | None = None
         self._raised = False
+        self.ended: str | None = None    # why the child ended on its own (killed, crashed), once it has
 
     def submit(self, audio: np.ndarray, capture_ns: int) -> None:
         try:
@@ -199,6 +211,9 @@ class ProcessAsr:
             self.stats.dropped_s += len(audio) / 16000
 
     def poll(self) -> list[ProcessWord]:
+        """The child's words since the last poll. A child found dead without being told to stop sets
+        `ended` (one sentence), after its last messages are read."""
+        dead = not self._stopped and self.ended is None and not self._proc.is_alive()   # before draining
         words = []
         while True:
             try:
@@ -217,6 +232,9 @@ class ProcessAsr:
             elif msg[0] == "stats":
                 self.stats.processed_s, dropped, self.stats.errors, self.stats.last_error = msg[1:]
                 self.stats.dropped_s = dropped + self._local_dropped_s
+        if dead and self.error is None:
+            self.ended = (f"the speech recogniser's process ({self.name}) ended unexpectedly "
+                          f"(exit code {self._proc.exitcode})")
         return words
 
     def stop(self, timeout_s: float = 3.0) -> list[ProcessWord]:

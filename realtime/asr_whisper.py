@@ -26,7 +26,7 @@ How it streams:
   second of buffer (a loop that slipped through would otherwise be committed, as both hypotheses agree).
 
 Times: a hypothesis word's times are seconds in the buffer; + the buffer's first stream sample gives
-stream samples, mapped to capture time through the chunks fed (``asr._Timeline``).
+stream samples, mapped to capture time through the chunks fed (``clock.SampleTimeline``).
 Text: Whisper's word with its outer punctuation removed ("everyone," -> "everyone").
 """
 from __future__ import annotations
@@ -38,7 +38,8 @@ import numpy as np
 from bodyformer.model.speech.audio import SAMPLE_RATE_HZ
 from bodyformer.model.speech.transcripts import normalise_word
 from bodyformer.model.speech.whisper_model import clean_text
-from bodyformer.realtime.asr import Word, WordEvent, _Timeline
+from bodyformer.realtime.asr import Word, WordEvent
+from bodyformer.realtime.clock import SampleTimeline
 from bodyformer.realtime.clock import MonotonicClock
 
 FRAME_SAMPLES = SAMPLE_RATE_HZ // 20  # the VAD decides per 50 ms frame
@@ -137,7 +138,7 @@ class WhisperAsr:
         self._end_silence = int(end_silence_s * SAMPLE_RATE_HZ)
         self._preroll = int(preroll_s * SAMPLE_RATE_HZ)
         self._mel_cls, self._vad_cls = StreamingMel, StreamingVad
-        self._timeline = _Timeline()
+        self._timeline = SampleTimeline()
         self._stab = TimedAgreement(tolerance=int(0.05 * SAMPLE_RATE_HZ))
         self.samples_fed = 0
         self.calls = 0          # Whisper transcriptions so far

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
-import json
+import math
 import os
 import socket
 import sys
@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.files import json_text, write_json_atomic
 from bodyformer.realtime.bench_viewers import Viewers
 from bodyformer.realtime.histogram import Histogram
 from bodyformer.realtime.process_stats import (cpu_time_s, machine_info, process_start_monotonic_ns,
@@ -143,15 +144,9 @@ def run(args) -> int:
 
 def _print(result: dict, as_json: bool, formatter) -> None:
     if as_json:
-        print(json.dumps(result, indent=1, allow_nan=False, default=_json_default))
+        print(json_text(result))
     else:
         print(formatter(result))
-
-
-def _json_default(value):
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    raise TypeError(f"not JSON: {type(value).__name__}")
 
 
 # ---------------------------------------------------------------- small measurements (pure-ish)
@@ -382,8 +377,8 @@ def delivery_report(sent_frames: list[int], client: dict) -> dict:
 def _engine_options(args, seconds: float):
     from bodyformer.realtime.engine import LiveOptions
 
-    if seconds <= 0:
-        raise UserError("--seconds (or --minutes) must be positive")
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise UserError(f"--seconds (or --minutes) must be a positive number, got {seconds:g}")
     path = Path(args.input)
     if not path.is_file():
         raise UserError(f"input {path} does not exist; give a WAV file")
@@ -563,8 +558,6 @@ def _stop_on_sigterm(engine) -> None:
 
 def _write_progress(path, engine, samples: list[dict], kind: str, tenths: TenthsLatency) -> None:
     """A snapshot of a run still going (read while a long soak runs)."""
-    from bodyformer.realtime.engine import write_json_atomic
-
     asr = engine.asr
     write_json_atomic(path, _clean({
         "bench": kind, "finished": False, "command": _command(), "audio_s": round(engine.audio_s, 1),

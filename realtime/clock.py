@@ -11,12 +11,18 @@ Conventions (DESIGN "Time"):
   runs tens of ppm away from CLOCK_MONOTONIC, and callbacks arrive with scheduling jitter, so the
   capture time comes from the sample count, anchored to the monotonic clock and disciplined against
   drift by ``CaptureClock`` (below).
+- So sample indices and capture times are not one line: ``SampleTimeline`` keeps the chunks'
+  (first sample index, capture time) pairs and maps either way through them (the recognisers' word
+  samples to capture times, the engine's word capture times back to stream samples and frames).
 """
 from __future__ import annotations
 
+import bisect
 import threading
 import time
 from collections import deque
+
+from bodyformer.model.speech.audio import SAMPLE_RATE_HZ
 
 NS_PER_S = 1_000_000_000
 
@@ -69,6 +75,41 @@ class VirtualClock:
     def sleep_until_ns(self, t_ns: int) -> None:
         with self._lock:
             self._now_ns = max(self._now_ns, int(t_ns))
+
+
+class SampleTimeline:
+    """Stream sample index <-> capture time, through the chunks fed (the newest `keep_chunks`).
+
+    ``add(sample_index, capture_ns)`` once per chunk, in stream order: its first sample's index and
+    capture time. Inside a chunk the samples are 1/16,000 s apart; between chunks the capture time
+    may jump (an overflow resynced the clock) or slowly stretch (the card's drift), while the
+    index runs on."""
+
+    def __init__(self, keep_chunks: int = 12000):
+        self._starts: deque[int] = deque(maxlen=keep_chunks)
+        self._times: deque[int] = deque(maxlen=keep_chunks)
+
+    def add(self, sample_index: int, capture_ns: int) -> None:
+        self._starts.append(int(sample_index))
+        self._times.append(int(capture_ns))
+
+    def to_ns(self, sample: float) -> int:
+        """The capture time of stream sample `sample` (0 before any chunk)."""
+        if not self._starts:
+            return 0
+        i = max(0, bisect.bisect_right(self._starts, sample) - 1)
+        return int(self._times[i] + (sample - self._starts[i]) * NS_PER_S / SAMPLE_RATE_HZ)
+
+    def to_sample(self, t_ns: int) -> float:
+        """The stream sample captured at `t_ns`: inside the chunk captured last before it, and no
+        further than the next chunk's first sample (a time in a gap the clock jumped over)."""
+        if not self._starts:
+            return 0.0
+        i = max(0, bisect.bisect_right(self._times, t_ns) - 1)
+        sample = self._starts[i] + (t_ns - self._times[i]) * SAMPLE_RATE_HZ / NS_PER_S
+        if i + 1 < len(self._starts):
+            sample = min(sample, float(self._starts[i + 1]))
+        return float(sample)
 
 
 class CaptureClock:

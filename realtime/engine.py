@@ -5,20 +5,23 @@ Threads (every hand-off is bounded, nothing blocks the audio callback):
     main        source chunks -> ASR worker (submit, never blocks) and the frame pipeline
                 (mel, VAD/modes, word track, streaming encoder/decoder) -> poses, decoded to
                 skeleton-local and humanoid rotations -> both playout schedulers (+ BVH record)
-    asr-*       realtime/asr.py AsrWorker: recognises words; the main thread polls its events
+    asr-*       the recogniser and word featuriser: by default a process of their own
+                (realtime/asr_process.py, so they never hold this process's GIL), with
+                --asr-in-process a thread (realtime/asr.py AsrWorker); the main thread polls the words
     playout     wakes at each scheduled send time: WebSocket at 20 fps, VMC at --fps
                 (interpolated); a pose not ready is an underrun (the last is held), nothing waits
     bodyformer-ws   the WebSocket/HTTP server's asyncio loop (realtime/outputs/ws.py)
 
 Time: every timestamp is CLOCK_MONOTONIC ns. pts_ns of frame k = capture time of its first
 sample, from the chunk timestamps (sample count anchored and disciplined by the source). A pose
-leaves at pts_ns + delay; end-to-end latency = actual send time - pts_ns.
+leaves at pts_ns + delay; end-to-end latency = actual send time - pts_ns. A word's capture times
+go back to stream samples (its frames) through the chunks' own timestamps (clock.SampleTimeline).
 
 With --fast (a WAV as fast as possible) there is no schedule: each pose is sent when made.
 """
 from __future__ import annotations
 
-import json
+import math
 import sys
 import threading
 import time
@@ -29,8 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
-from bodyformer.model.files import atomic_output
 from bodyformer.model.variety import DEFAULT_VARIETY, check_variety
+from bodyformer.realtime.clock import SampleTimeline
 from bodyformer.realtime.histogram import Histogram
 
 FRAME_NS = 50_000_000
@@ -216,6 +219,7 @@ class Engine:
         self._sent_through = {"ws": -1, "vmc": -1}
         self._pending_log: deque = deque()  # log lines of ticks whose frame is not made yet
         self._word_queue: deque = deque()   # (WordEvent, features) from the ASR thread
+        self.samples = SampleTimeline()      # stream sample <-> capture time, per chunk
         self.ws = self.vmc = self.recorder = self.log = self.asr = None
 
     # ---------------------------------------------------------------- set-up
@@ -242,7 +246,7 @@ class Engine:
                             f"plus one frame, so every pose would come too late; give at least "
                             f"{opts.lookahead_ms + FRAME_MS}, or leave --delay-ms out (it then follows the "
                             f"lookahead: {default_delay_ms(opts.lookahead_ms)} ms)")
-        if opts.duration_s is not None and opts.duration_s <= 0:
+        if opts.duration_s is not None and not (math.isfinite(opts.duration_s) and opts.duration_s > 0):
             raise UserError(f"--duration-s must be a positive number of seconds, got {opts.duration_s:g}")
         if opts.threads < 1:
             raise UserError(f"--threads must be at least 1, got {opts.threads}")
@@ -339,7 +343,7 @@ class Engine:
         said = False
         while not self._stop_requested.is_set():
             self._take_words()                         # "ready", or the child's error as a UserError
-            if self.asr.ready:
+            if self.asr.ready or self.asr.ended:       # ended: _take_words said so
                 break
             if time.monotonic() - t0 > ASR_LOAD_TIMEOUT_S:
                 print_err(f"bodyformer: the speech recogniser did not load in {ASR_LOAD_TIMEOUT_S:g} s; "
@@ -368,6 +372,7 @@ class Engine:
             chunks = self._mic_chunks() if isinstance(self.source, MicSource) else iter(self.source)
             for chunk in chunks:
                 timeline = (chunk.sample_index, chunk.capture_ns)
+                self.samples.add(chunk.sample_index, chunk.capture_ns)
                 if self.stream_start_ns is None:
                     self.stream_start_ns = chunk.capture_ns - chunk.sample_index * 1_000_000_000 // 16000
                 if self.asr is not None:
@@ -400,7 +405,7 @@ class Engine:
                 with self._cv:
                     # the stream's length is known before its last poses are made: the playout must
                     # not tick past it (a slow finish would send a held pose for a frame never made)
-                    self._last_frame = self.pipeline.frames_at_finish() - 1
+                    self._set_last_frame(self.pipeline.frames_at_finish() - 1)
                     self._cv.notify_all()
                 t0 = time.perf_counter()
                 poses = self.pipeline.finish()
@@ -408,7 +413,7 @@ class Engine:
                 if timeline is not None:
                     self._offer(poses, timeline)
             with self._cv:
-                self._last_frame = self.frames_made - 1
+                self._set_last_frame(self.frames_made - 1)
                 self._cv.notify_all()
             if self.asr is not None:
                 if self.opts.asr_in_process:
@@ -437,6 +442,12 @@ class Engine:
         return self.summary()
 
     stream_start_ns: int | None = None
+
+    def _set_last_frame(self, frame: int) -> None:
+        """The stream ends at `frame` (-1: no frame made); the caller holds self._cv."""
+        self._last_frame = frame
+        self.ws_sched.end_at(frame)
+        self.vmc_sched.end_at(frame)
 
     def request_stop(self) -> None:
         """Stop as a clean end of input would (safe from a signal handler: SIGTERM, a first Ctrl-C):
@@ -518,17 +529,21 @@ class Engine:
     def _take_words(self) -> None:
         """Model thread: words that arrived since the last chunk join the word track now."""
         if not self.opts.asr_in_process and self.asr is not None:
-            was_ready = self.asr.ready
+            was_ready, had_ended = self.asr.ready, self.asr.ended
             for w in self.asr.poll():
                 self._word_queue.append((w, w.features))
             if self.asr.ready and not was_ready and self.asr.predicted_empty is not None:
                 self.pipeline.word_view.set_predicted_empty(self.asr.predicted_empty)
+            if self.asr.ended and not had_ended:       # the poses go on, from the audio alone
+                print_err(f"bodyformer: {self.asr.ended}; going on without its words")
         taken = []
         while self._word_queue and self.stream_start_ns is not None:
             e, got = self._word_queue.popleft()
             if got is not None:
-                start_s = (e.start_ns - self.stream_start_ns) / 1e9
-                end_s = (e.end_ns - self.stream_start_ns) / 1e9
+                # by the chunks' own capture times: after an overflow or an hour of the card's
+                # drift, stream_start_ns + samples / 16 kHz is off by frames (a WAV: the same)
+                start_s = self.samples.to_sample(e.start_ns) / 16000
+                end_s = self.samples.to_sample(e.end_ns) / 16000
                 self.pipeline.add_word_features(start_s, end_s, float(self.pipeline.frames_in), *got)
             taken.append({"w": e.text, "start_ns": e.start_ns, "end_ns": e.end_ns, "final": True,
                           "lag_ms": e.lag_ms})
@@ -584,8 +599,13 @@ class Engine:
 
     def _playout_loop(self) -> None:
         next_stats = None
+        finished = False
         while not self._stop.is_set():
             with self._cv:
+                last = self._last_frame
+                if last is not None and self._sent_through["ws"] >= last and self._sent_through["vmc"] >= last:
+                    finished = True           # every frame made is sent (none at all: last is -1)
+                    break
                 due = [t for t in (self.ws_sched.next_send_ns(), self.vmc_sched.next_send_ns()) if t is not None]
                 now = self.clock.now_ns()
                 if not due or min(due) > now:
@@ -602,8 +622,8 @@ class Engine:
                     self._send_ws(f.pose, f.send_ns, self.clock.now_ns(), f.underrun, f.pts_ns, f.frame)
                 self._sent_through["ws"] = f.frame
             for f in vmc_frames:
-                if last is not None and (f.frame > last or (f.frame == last and f.phase > 0)):
-                    continue
+                if last is not None and f.frame > last:
+                    continue                  # (a tick between the last frame and the next shows the last)
                 if f.pose is not None:
                     self._send_vmc(f.pose, f.send_ns, self.clock.now_ns(), f.underrun, f.pts_ns)
                 self._sent_through["vmc"] = f.frame
@@ -611,9 +631,8 @@ class Engine:
             if next_stats is None or now >= next_stats:
                 next_stats = now + STATS_INTERVAL_NS
                 self._publish_stats()
-            if last is not None and self._sent_through["ws"] >= last and self._sent_through["vmc"] >= last:
-                self._publish_stats()
-                return
+        if finished:
+            self._publish_stats()
 
     def _send_ws(self, pose, scheduled_ns, sent_ns, underrun, pts_ns=None, frame=None) -> None:
         pts_ns = pose.pts_ns if pts_ns is None else pts_ns
@@ -664,20 +683,33 @@ class Engine:
                     self.log.write_frame(*self._pending_log.popleft())
             except UserError as exc:
                 self._output_failure = exc
-        for name in ("recorder", "log", "vmc"):
-            self._close_quietly(name)
+        for name in ("recorder", "log"):
+            try:
+                self._close_quietly(name, report=True)
+            except UserError as exc:         # its last lines could not be written (a full disk)
+                self._output_failure = self._output_failure or exc
+        self._close_quietly("vmc")
         if self.ws is not None:
             self.ws.stop()
+        if self.asr is not None:             # a set-up that failed after the recogniser started
+            try:
+                self.asr.stop(timeout_s=1.0)    # (after a run: stopped already, nothing to do)
+            except Exception:  # noqa: BLE001 - its error was reported, or the run failed anyway
+                pass
 
-    def _close_quietly(self, name: str, forget: bool = False) -> None:
+    def _close_quietly(self, name: str, forget: bool = False, report: bool = False) -> None:
         """Close one output (recorder, log, vmc); closing must not hide the run's result. `forget`:
-        no more frames go to it (it failed), and the summary does not name it."""
+        no more frames go to it (it failed), and the summary does not name it. `report`: a UserError
+        of the close (its last frames not written) is raised, any other error is not."""
         part = getattr(self, name)
         if forget:
             setattr(self, name, None)
         if part is not None:
             try:
                 part.close()
+            except UserError:
+                if report:
+                    raise
             except Exception:  # noqa: BLE001
                 pass
 
@@ -722,7 +754,9 @@ class Engine:
 def format_summary(s: dict) -> str:
     lat = s["e2e_latency_ms"]
     lines = [f"frames: {s['frames']} ({s['audio_s']:.1f} s of audio), words: {s['words']}"]
-    if not s["fast"]:
+    if not s["fast"] and not math.isfinite(lat["p50"]):
+        lines.append("no pose was sent: the run stopped before its first")
+    elif not s["fast"]:
         lines.append(f"latency capture->send (20 fps WebSocket path): p50 {lat['p50']:.1f} ms, "
                      f"p95 {lat['p95']:.1f} ms, p99 {lat['p99']:.1f} ms; jitter {s['jitter_ms']:.1f} ms; "
                      f"underruns {s['underruns']}")
@@ -734,20 +768,14 @@ def format_summary(s: dict) -> str:
             lines.append(f"{s['underruns']} of {s['frames']} poses were not ready in time: on this machine a pose is "
                          f"ready {s['pose_ready_ms']['p99']:.0f} ms after capture (p99); "
                          f"--delay-ms {s['suggested_delay_ms']} would cover it")
-    lines.append(f"model compute: {s['rtf_model']:.3f} s per second of audio; memory {s['rss_mb']:.0f} MB")
+    compute = f"{s['rtf_model']:.3f} s per second of audio" if math.isfinite(s["rtf_model"]) else "no audio"
+    lines.append(f"model compute: {compute}; memory {s['rss_mb']:.0f} MB")
     if "speaking_speed" in s:
         r = s["speaking_speed"]
         fmt = lambda v: "-" if v is None else f"{v:.3f}"   # noqa: E731
         lines.append(f"joint speed: speaking {fmt(r['speech_mps'])} m/s, not speaking {fmt(r['silence_mps'])} m/s, "
                      f"ratio {fmt(r['ratio'])}")
     return "\n".join(lines)
-
-
-def write_json_atomic(path, data) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_output(path) as f:
-        f.write(json.dumps(data, indent=1))
 
 
 def print_err(msg: str) -> None:

@@ -22,7 +22,9 @@ Conventions:
   So poses that are all late by more than the delay still move the avatar, a frame or more behind,
   instead of one held pose for as long as they stay late.
 - The scheduler starts at the first offered frame (or ``start(frame, pts_ns)``) and never
-  sends a tick before it.
+  sends a tick before it. Once the stream's last frame is known (``end_at``), a tick between it
+  and the frame after (never made) shows the last pose itself: at 30 fps an odd last frame has no
+  tick of its own, and the avatar stops on the last pose, not two thirds of the way to it.
 
 - The delay must cover the time a pose takes to be made (capture of its first sample to the pose
   in hand: its frame, the lookahead, the compute). ``suggested_delay_ms`` turns the measured p99
@@ -132,6 +134,7 @@ class PlayoutScheduler:
         self._waiting_for: set[int] = set()  # frames an underrun tick wanted
         self._last_sent: HumanoidPose | None = None
         self._newest_late: HumanoidPose | None = None  # newest pose offered after its tick went out
+        self._last_frame: int | None = None  # the stream's last frame, once known (end_at)
         self.stats = PlayoutStats()
 
     @property
@@ -145,6 +148,11 @@ class PlayoutScheduler:
             return
         self._next_tick = -(-frame * self._den // self._num)  # first tick with u >= frame
         self._anchor = (int(frame), int(pts_ns))
+
+    def end_at(self, frame: int) -> None:
+        """The stream ends at model frame `frame`: a tick between it and the next frame (there is
+        none) shows it as it is, not interpolated and not an underrun."""
+        self._last_frame = int(frame)
 
     def offer(self, pose: HumanoidPose) -> None:
         """A model pose is ready (any order; normally increasing frames)."""
@@ -202,11 +210,12 @@ class PlayoutScheduler:
     def _make(self, tick: int, send_ns: int) -> OutputFrame:
         k, phase = self._tick_frame(tick)
         pts_ns = send_ns - self.delay_ns - self.extra_delay_ns
-        needed = [k, k + 1] if phase > 0 else [k]
+        between = phase > 0 and k != self._last_frame     # the last frame has no next to move to
+        needed = [k, k + 1] if between else [k]
         missing = [f for f in needed if f not in self._poses]
         interpolated = False
         if not missing:
-            if phase > 0:
+            if between:
                 pose = interpolate_pose(self._poses[k], self._poses[k + 1], phase)
                 interpolated = True
                 self.stats.interpolated += 1

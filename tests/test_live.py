@@ -129,8 +129,17 @@ def test_live_realtime_streams_websocket_and_vmc(tiny_dataset, tiny_checkpoint, 
     (["--delay-ms", "-5"], "--delay-ms"),
     (["--lookahead-ms", "100", "--delay-ms", "120"], "--delay-ms"),   # shorter than lookahead + a frame
     (["--duration-s", "0"], "--duration-s"),
+    (["--duration-s", "nan"], "--duration-s"),       # was accepted and ignored: with --loop, no end
+    (["--duration-s", "inf"], "--duration-s"),
+    (["--seed", str(2**64)], "--seed"),              # was an overflow traceback
+    (["--seed", "-1"], "--seed"),
+    # a summary file that cannot be written: refused before the run, not a traceback after it
+    (["--summary-json", "."], "is a folder"),
+    (["--summary-json", "a-file/s.json"], "a-file is a file"),
+    (["--summary-json", "/proc/bodyformer-summary.json"], "cannot write in /proc"),
 ])
 def test_live_bad_setups_end_in_one_sentence(tiny_checkpoint, tiny_dataset, tmp_path, extra, needle):
+    (tmp_path / "a-file").write_text("not a folder")
     args = ["live", "--input", tiny_dataset / "wav" / "clip00.wav", "--checkpoint", tiny_checkpoint,
             "--no-ws", "--fast"]
     r = bf(*args, *extra, cwd=tmp_path)
@@ -216,6 +225,7 @@ class _SlowToLoadAsr:
         self.polls_left, self.ready, self.predicted_empty = polls, False, None
         self.stats = ProcessAsrStats()
         self.submitted_before_ready = self.submitted = 0
+        self.ended = None
 
     def poll(self):
         self.polls_left -= 1
@@ -319,3 +329,242 @@ def test_a_recogniser_that_never_loads_does_not_hold_a_wav_replay_for_ever(tiny_
     assert summary["frames"] == 20 and fake.submitted == 50 and not fake.ready
     err = capsys.readouterr().err
     assert "did not load in 0.3 s; starting without its words" in err, err
+
+
+class _StubEngine:
+    """An Engine that runs at once and returns `summary` (run_engine's own work is what is tested)."""
+
+    def __init__(self, summary, during_run=None):
+        self.summary, self.during_run, self.ws, self.vmc, self.made = summary, during_run, None, None, []
+
+    def __call__(self, opts):
+        self.made.append(opts)
+        return self
+
+    stop_requested = False
+
+    def setup(self):
+        pass
+
+    def close(self):
+        pass
+
+    def request_stop(self):
+        pass
+
+    def run(self):
+        if self.during_run:
+            self.during_run()
+        return self.summary
+
+
+def _live_with(monkeypatch, stub, *args):
+    from bodyformer.realtime import live
+    from bodyformer.realtime.cli import main
+
+    monkeypatch.setattr(live, "Engine", stub)
+    monkeypatch.setattr(live, "format_summary", lambda s: f"frames: {s['frames']} (the summary)")
+    return main(["live", "--input", "x.wav", "--asr", "none", "--no-ws", "--no-vmc", "--quiet", *map(str, args)])
+
+
+def test_a_summary_json_that_fails_at_the_end_comes_after_the_printed_summary(monkeypatch, capsys, tmp_path):
+    target = tmp_path / "s.json"
+    stub = _StubEngine({"frames": 7}, during_run=lambda: target.mkdir())   # writable at the start, not at the end
+    assert _live_with(monkeypatch, stub, "--summary-json", target) == 2
+    out, err = capsys.readouterr()
+    assert "frames: 7 (the summary)" in out
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("bodyformer: error: --summary-json ") and \
+        "cannot write the summary" in lines[0], err
+
+
+def test_a_summary_json_folder_is_refused_before_the_engine_is_made(monkeypatch, capsys, tmp_path):
+    stub = _StubEngine({"frames": 7})
+    assert _live_with(monkeypatch, stub, "--summary-json", tmp_path) == 2
+    assert stub.made == [] and "is a folder" in capsys.readouterr().err
+
+
+def test_the_summary_json_has_null_where_a_percentile_is_empty(monkeypatch, tmp_path):
+    target = tmp_path / "new" / "s.json"                   # a missing folder is made, as before
+    nan = float("nan")
+    stub = _StubEngine({"frames": 7, "e2e_latency_ms": {"p50": nan, "p95": nan, "p99": nan},
+                        "asr": {"lag_ms": {"p50": np.float64(nan), "p95": np.float32(1.5)}},
+                        "rtf_model": float("inf"), "words": 0})
+    assert _live_with(monkeypatch, stub, "--summary-json", target) == 0
+
+    def refuse(name):
+        raise AssertionError(f"{name} in the summary JSON")
+    data = json.loads(target.read_text(), parse_constant=refuse)     # standard JSON (JSON.parse reads it)
+    assert data["e2e_latency_ms"] == {"p50": None, "p95": None, "p99": None}
+    assert data["asr"]["lag_ms"] == {"p50": None, "p95": 1.5} and data["rtf_model"] is None
+    assert data["frames"] == 7 and data["words"] == 0
+
+
+def test_demo_out_that_is_a_file_is_one_sentence(tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    for out, needle in ((afile, "is a file"), (afile / "sub", "cannot make the folder")):
+        r = bf("demo", "--out", out, "--asr", "none", timeout=60)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and "Traceback" not in r.stderr and len(lines) == 1 and needle in lines[0], r.stderr
+    assert afile.read_text() == "x"
+
+
+def _seconds_of(tiny_dataset, tmp_path, seconds):
+    audio, sr = read_wav(tiny_dataset / "wav" / "clip00.wav")
+    wav = tmp_path / f"{seconds}s.wav"
+    write_wav(wav, audio[: int(seconds * sr)], sr)
+    return wav
+
+
+def test_at_30_fps_a_stream_with_an_odd_last_frame_ends_on_that_pose(tiny_dataset, tiny_checkpoint, tmp_path):
+    """Ten frames: frame 9 has no 30 fps tick of its own; the tick after it shows it (once it was
+    skipped, the VMC path never finished, and every such run waited out a 5 s deadline)."""
+    from bodyformer.realtime.engine import Engine, LiveOptions
+
+    engine = Engine(LiveOptions(input=str(_seconds_of(tiny_dataset, tmp_path, 0.5)), checkpoint=str(tiny_checkpoint),
+                                asr="none", vmc=None, ws=None, quiet=True, fps=30))
+    sent = []
+    try:
+        engine.setup()
+        send = engine._send_vmc
+        engine._send_vmc = lambda pose, *a: (sent.append(pose.frame), send(pose, *a))
+        summary = engine.run()
+    finally:
+        engine.close()
+    assert summary["frames"] == 10
+    assert summary["vmc"]["sent"] == 15 and summary["vmc"]["underruns"] == 0    # u = 0, 2/3, ..., 9 1/3
+    assert sent[-1] == 9
+
+
+class _SilentMic:
+    """A microphone that opens and delivers nothing (a muted USB headset), without PortAudio."""
+
+    info = {"name": "silent"}
+
+    def __init__(self):
+        self._ended = threading.Event()
+
+    def start(self):
+        return self
+
+    def __iter__(self):
+        while not self._ended.wait(0.05):
+            pass
+        return iter(())
+
+    def end(self):
+        self._ended.set()
+
+    def stop(self):
+        self._ended.set()
+
+
+def test_a_stop_before_the_first_pose_ends_at_once_with_a_summary(tiny_checkpoint, tmp_path, monkeypatch):
+    from bodyformer.realtime.engine import Engine, LiveOptions, format_summary
+
+    engine = Engine(LiveOptions(input="mic", checkpoint=str(tiny_checkpoint), asr="none", vmc=None, ws=None,
+                                quiet=True))
+    monkeypatch.setattr(Engine, "_make_source", lambda self: _SilentMic())
+    try:
+        engine.setup()
+        threading.Timer(0.3, engine.request_stop).start()
+        summary = engine.run()
+    finally:
+        engine.close()
+    assert summary["frames"] == 0 and summary["audio_s"] == 0
+    text = format_summary(summary)
+    assert "no pose was sent" in text and "nan" not in text, text
+
+
+def test_a_recording_whose_last_frames_cannot_be_written_is_an_error_not_a_success(tiny_dataset, tiny_checkpoint,
+                                                                                  tmp_path):
+    """The file-size limit (as a full disk) lets the flush at frame 20 through but not the last one
+    at close: the run says so in one line, exit 2, and the file keeps its first 20 frames."""
+    import resource
+    import signal
+
+    wav = _seconds_of(tiny_dataset, tmp_path, 1.5)
+    args = ("live", "--input", wav, "--fast", "--asr", "none", "--no-vmc", "--no-ws", "--quiet",
+            "--checkpoint", tiny_checkpoint)
+    whole = bf(*args, "--record", tmp_path / "whole.bvh")
+    assert whole.returncode == 0, whole.stderr
+    text = (tmp_path / "whole.bvh").read_text()
+    rows = text.split("Frame Time:", 1)[1].split("\n", 1)[1].splitlines()
+    assert len(rows) == 30
+    limit = len(text.encode()) - sum(len(r) + 1 for r in rows[25:])          # room for 25 rows, not 30
+
+    def small_files():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)                         # a write fails with EFBIG
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    cut = bf(*args, "--record", tmp_path / "cut.bvh", preexec_fn=small_files)
+    assert cut.returncode == 2, (cut.returncode, cut.stderr)
+    message = cut.stderr.strip().splitlines()
+    assert len(message) == 1 and "keeps its first 20 frames" in message[0], cut.stderr
+    assert read_bvh(tmp_path / "cut.bvh").motion.shape[0] == 20
+
+
+def test_a_recogniser_process_that_dies_leaves_the_poses_going(tiny_dataset, tiny_checkpoint, tmp_path, capsys):
+    import os
+    import signal
+
+    from bodyformer.realtime.asr_process import ProcessAsr
+    from bodyformer.realtime.engine import Engine, LiveOptions
+
+    engine = Engine(LiveOptions(input=str(_seconds_of(tiny_dataset, tmp_path, 1.0)), checkpoint=str(tiny_checkpoint),
+                                asr="none", vmc=None, ws=None, quiet=True))
+    try:
+        engine.setup()
+        engine.asr = ProcessAsr("none")
+        os.kill(engine.asr._proc.pid, signal.SIGKILL)         # the OOM killer, while it loads
+        summary = engine.run()
+    finally:
+        engine.close()
+    assert summary["frames"] == 20
+    err = capsys.readouterr().err
+    assert "ended unexpectedly (exit code -9); going on without its words" in err, err
+    assert "did not load" not in err                         # it did not wait out the load timeout
+
+
+def test_a_set_up_that_fails_after_the_recogniser_started_stops_it(tiny_dataset, tiny_checkpoint, tmp_path):
+    from bodyformer.model.errors import UserError
+    from bodyformer.realtime.engine import Engine, LiveOptions
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        engine = Engine(LiveOptions(input=str(_seconds_of(tiny_dataset, tmp_path, 1.0)),
+                                    checkpoint=str(tiny_checkpoint), asr="pocketsphinx", vmc=None,
+                                    ws=f"127.0.0.1:{busy.getsockname()[1]}", quiet=True))
+        with pytest.raises(UserError, match="in use"):
+            engine.setup()
+        engine.close()
+    assert engine.asr is not None and not engine.asr._proc.is_alive()
+
+
+def test_a_word_lands_on_its_own_frames_after_the_capture_clock_jumped(tiny_checkpoint):
+    """An overflow 10 s in lost 100 ms: later chunks are captured 100 ms later than their sample
+    index says. A word spoken at 60 s of stream audio is placed at 60 s (once at 60.1 s: 2 frames late)."""
+    from bodyformer.realtime.asr_process import ProcessWord
+    from bodyformer.realtime.engine import Engine, LiveOptions
+
+    def capture_ns(sample):
+        return 10 ** 12 + sample * 10 ** 9 // 16000 + (100_000_000 if sample >= 160_000 else 0)
+
+    engine = Engine(LiveOptions(input="mic", checkpoint=str(tiny_checkpoint), asr="none", vmc=None, ws=None,
+                                quiet=True))
+    engine.opts.asr_in_process = True                      # words come from the queue below only
+    engine._make_source = lambda: _SilentMic()
+    try:
+        engine.setup()
+        placed = []
+        engine.pipeline.add_word_features = lambda start_s, end_s, *rest: placed.append((start_s, end_s))
+        for first in range(0, 61 * 16000, 320):
+            engine.samples.add(first, capture_ns(first))
+        engine.stream_start_ns = capture_ns(0)
+        start, end = capture_ns(60 * 16000), capture_ns(60 * 16000 + 8000)
+        engine._word_queue.append((ProcessWord("hello", start, end, end + 500_000_000, None), (None, None)))
+        engine._take_words()
+    finally:
+        engine.close()
+    assert placed == [pytest.approx((60.0, 60.5), abs=1e-4)]

@@ -313,3 +313,75 @@ def test_the_recogniser_process_yields_the_cpu_to_the_pose_path_and_its_threads_
     assert before == parent and after == min(19, parent + step) and thread == after and step > 0
     assert kinds == 1 and lowest == after, "a thread kept the higher priority"
     assert os.nice(0) == parent
+
+
+ORPHANED_RECOGNISER_SCRIPT = r'''
+import time
+from bodyformer.realtime.asr_process import ProcessAsr
+
+if __name__ == "__main__":
+    asr = ProcessAsr("none")
+    while not asr.ready:
+        asr.poll()
+        time.sleep(0.05)
+    print(asr._proc.pid, flush=True)
+    time.sleep(600)                      # killed with SIGKILL long before this
+'''
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_a_recogniser_process_whose_parent_is_killed_ends_too(tmp_path):
+    """A parent killed by SIGKILL (the OOM killer) says no "stop": the child notices its parent is
+    gone and ends instead of waiting for audio for ever."""
+    import os
+    import signal
+    import sys
+    import time
+
+    if not Path("/proc/self/stat").exists():
+        pytest.skip("needs /proc to see whether the child still runs")
+    script = tmp_path / "orphan.py"
+    script.write_text(ORPHANED_RECOGNISER_SCRIPT)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        child_pid = int(parent.stdout.readline())
+        assert _running(child_pid)
+    finally:
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait()
+    for _ in range(200):                 # it checks every PARENT_CHECK_S (1 s); 20 s of patience
+        if not _running(child_pid):
+            break
+        time.sleep(0.1)
+    alive = _running(child_pid)
+    if alive:
+        os.kill(child_pid, signal.SIGKILL)
+    assert not alive
+
+
+def test_a_recogniser_process_that_was_killed_says_so_once_its_words_are_read():
+    import os
+    import signal
+    import time
+
+    from bodyformer.realtime.asr_process import ProcessAsr
+
+    asr = ProcessAsr("none")
+    try:
+        while not asr.ready:
+            asr.poll()
+            time.sleep(0.05)
+        assert asr.ended is None
+        os.kill(asr._proc.pid, signal.SIGKILL)
+        asr._proc.join(10)
+        assert asr.poll() == [] and asr.ended is not None
+        assert "ended unexpectedly (exit code -9)" in asr.ended
+    finally:
+        asr.stop(timeout_s=1.0)

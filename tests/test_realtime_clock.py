@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from bodyformer.realtime.clock import CaptureClock, MonotonicClock, VirtualClock
+from bodyformer.realtime.clock import CaptureClock, MonotonicClock, SampleTimeline, VirtualClock
 
 
 def test_virtual_clock_moves_only_when_told():
@@ -128,3 +128,22 @@ def test_the_microphone_reader_resyncs_its_clock_at_the_overflows_callback():
     untold = clock_after(None)
     assert abs(told.time_of(late) - truth) < 1_000_000
     assert abs(untold.time_of(late) - truth) > 80_000_000
+
+
+def test_the_sample_timeline_maps_both_ways_through_a_jump_and_a_drifting_card():
+    """20 ms chunks from a card 50 ppm fast, and an overflow at 10 s that lost 100 ms (the capture
+    times jump, the stream's sample index runs on): a capture time goes back to its own sample."""
+    def capture_ns(sample):
+        return 10 ** 12 + int(sample * 1e9 / 16000 / (1 + 50e-6)) + (100_000_000 if sample >= 160_000 else 0)
+
+    timeline = SampleTimeline(keep_chunks=10 ** 6)
+    for first in range(0, 3600 * 16000, 320):
+        timeline.add(first, capture_ns(first))
+    for sample in (0, 3200.5, 159_999, 160_000, 160_170, 60 * 16000, 3599 * 16000 + 17):
+        assert timeline.to_sample(timeline.to_ns(sample)) == pytest.approx(sample, abs=0.01)
+        assert timeline.to_sample(capture_ns(int(sample))) == pytest.approx(int(sample), abs=1)
+    # a time inside the 100 ms the clock jumped over is the first sample after the jump
+    assert timeline.to_sample(capture_ns(159_680) + 50_000_000) == 160_000
+    # before the first chunk: the first sample, extrapolated back
+    assert timeline.to_sample(capture_ns(0) - 1_000_000) == pytest.approx(-16, abs=0.01)
+    assert SampleTimeline().to_sample(5) == 0.0 and SampleTimeline().to_ns(5) == 0

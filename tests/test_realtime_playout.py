@@ -147,3 +147,25 @@ def test_the_suggested_delay_covers_the_p99_only_when_underruns_were_many():
     assert suggested_delay_ms(336.3, 150, underruns=3, ticks=314) is None       # under 1 %: no advice
     assert suggested_delay_ms(None, 150, underruns=10, ticks=20) is None        # nothing measured
     assert suggested_delay_ms(200.0, 150, underruns=0, ticks=0) is None
+
+
+def test_at_thirty_fps_the_tick_after_an_odd_last_frame_shows_that_pose_not_an_underrun():
+    sched = PlayoutScheduler(0, out_fps=30)
+    for k in range(4):                      # frames 0-3: frame 3 gets no tick of its own at 30 fps
+        sched.offer(_pose(k))
+    sched.end_at(3)
+    outs = sched.poll(PTS0_NS + 4 * FRAME_NS + FRAME_NS // 2)   # u <= 10/3 is due
+    assert [round(o.frame + o.phase, 6) for o in outs][-2:] == [round(8 / 3, 6), round(10 / 3, 6)]
+    last = outs[-1]
+    assert last.frame == 3 and last.pose is not None and last.pose.frame == 3
+    assert not last.underrun and not last.interpolated
+    np.testing.assert_array_equal(last.pose.quats, _pose(3).quats)
+    assert sched.stats.underruns == 0
+
+
+def test_without_an_end_the_tick_after_the_newest_frame_waits_for_the_next_one():
+    sched = PlayoutScheduler(0, out_fps=30)
+    for k in range(4):
+        sched.offer(_pose(k))
+    outs = sched.poll(PTS0_NS + 4 * FRAME_NS + FRAME_NS // 2)   # u <= 10/3 is due
+    assert outs[-1].frame == 3 and outs[-1].underrun          # frame 4 may still come
