@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import queue
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -245,10 +246,20 @@ class ProcessAsr:
             self._inbox.put(("stop",), timeout=1.0)
         except queue.Full:
             pass
-        self._proc.join(timeout_s)
+        # read while waiting: a child with more queued than the pipe holds cannot exit before
+        # it is read (its queue's feeder thread blocks), and would be killed with its last words
         words = []
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                words += self.poll()
+            except UserError:
+                pass
+            if not self._proc.is_alive() or time.monotonic() >= deadline:
+                break
+            self._proc.join(0.05)
         try:
-            words = self.poll()
+            words += self.poll()
         except UserError:
             pass
         if self.error and not self._raised:

@@ -325,9 +325,11 @@ class Engine:
             self._stop.set()
             with self._cv:
                 self._cv.notify_all()
-            if self.asr is not None and not self.opts.asr_in_process:
-                self.asr.stop(timeout_s=1.0)
-            self.close()
+            try:
+                if self.asr is not None and not self.opts.asr_in_process:
+                    self.asr.stop(timeout_s=1.0)
+            finally:
+                self.close()
             raise
 
     def _wait_for_recogniser(self) -> None:
@@ -436,6 +438,8 @@ class Engine:
             if playout is not None:
                 playout.join(2.0)
             self.close()
+        if self._playout_crash is not None:
+            raise self._playout_crash
         failure = failure or self._output_failure
         if failure is not None:
             raise failure
@@ -587,14 +591,19 @@ class Engine:
 
     # ---------------------------------------------------------------- playout
     _output_failure = None   # a UserError of the playout thread (the log's disk is full)
+    _playout_crash = None    # any other exception of the playout thread (a bug): raised at the end
 
     def _playout_until_failure(self) -> None:
         """The playout thread: an output that cannot be written stops the run, as a lost
-        microphone does (what was written is kept), and the main thread raises it at the end."""
+        microphone does (what was written is kept), and the main thread raises it at the end;
+        so does an exception no one expected, rather than the run going on without outputs."""
         try:
             self._playout_loop()
         except UserError as exc:
             self._output_failure = exc
+            self.request_stop()
+        except Exception as exc:  # noqa: BLE001 - handed to the main thread whole
+            self._playout_crash = exc
             self.request_stop()
 
     def _playout_loop(self) -> None:

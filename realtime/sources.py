@@ -369,9 +369,13 @@ class MicSource:
             self._chunks.put_nowait(chunk)
 
     def read(self, timeout_s: float | None = None) -> Chunk | None:
-        """The next chunk, or None after ``timeout_s`` without one."""
+        """The next chunk, or None after ``timeout_s`` without one. The reader's error (the device
+        went away) is raised once the chunks it delivered before are all read."""
         if self._error is not None:
-            raise self._error
+            try:
+                return self._chunks.get_nowait()
+            except queue.Empty:
+                raise self._error from None
         try:
             return self._chunks.get(timeout=timeout_s)
         except queue.Empty:

@@ -568,3 +568,26 @@ def test_a_word_lands_on_its_own_frames_after_the_capture_clock_jumped(tiny_chec
     finally:
         engine.close()
     assert placed == [pytest.approx((60.0, 60.5), abs=1e-4)]
+
+
+def test_an_unexpected_error_in_the_playout_thread_ends_the_run_with_it(tiny_dataset, tiny_checkpoint, tmp_path):
+    """Not a UserError (a bug): before, the playout thread died with it and the run went on to a
+    clean exit with no outputs; now the run stops and raises it."""
+    from bodyformer.realtime.engine import Engine, LiveOptions
+
+    engine = Engine(LiveOptions(input=str(_seconds_of(tiny_dataset, tmp_path, 2.0)), checkpoint=str(tiny_checkpoint),
+                                asr="none", vmc=None, ws=None, quiet=True, record=str(tmp_path / "r.bvh")))
+    try:
+        engine.setup()
+        send = engine._send_ws
+
+        def fails_at_frame_5(pose, *rest):
+            if pose.frame == 5:
+                raise RuntimeError("a bug in an output")
+            send(pose, *rest)
+        engine._send_ws = fails_at_frame_5
+        with pytest.raises(RuntimeError, match="a bug in an output"):
+            engine.run()
+    finally:
+        engine.close()
+    assert 5 <= read_bvh(tmp_path / "r.bvh").motion.shape[0] < 40     # stopped early, what was made kept

@@ -385,3 +385,29 @@ def test_a_recogniser_process_that_was_killed_says_so_once_its_words_are_read():
         assert "ended unexpectedly (exit code -9)" in asr.ended
     finally:
         asr.stop(timeout_s=1.0)
+
+
+def test_stopping_a_recogniser_with_more_queued_than_the_pipe_holds_lets_it_end_by_itself():
+    """Every chunk the child takes sends a stats message; 2,000 unread ones (over 64 KiB) keep its
+    queue's feeder from finishing, so the child can only exit once the parent reads while it waits
+    (before, stop() joined first, timed out and killed it, and its last words went with it)."""
+    import time
+
+    from bodyformer.realtime.asr_process import ProcessAsr
+
+    asr = ProcessAsr("none")
+    try:
+        while not asr.ready:
+            asr.poll()
+            time.sleep(0.05)
+        chunk = np.zeros(320, np.float32)
+        for batch in range(5):
+            for i in range(400):
+                asr.submit(chunk, time.monotonic_ns())
+            deadline = time.monotonic() + 10
+            while asr._inbox.qsize() and time.monotonic() < deadline:   # taken, answered, not read
+                time.sleep(0.05)
+    finally:
+        asr.stop(timeout_s=5.0)
+    assert asr._proc.exitcode == 0, asr._proc.exitcode          # -9: it had to be killed
+    assert asr.stats.processed_s == pytest.approx(2000 * 0.02, abs=0.5)

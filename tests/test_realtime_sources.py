@@ -195,3 +195,21 @@ def test_a_stream_stuck_closing_makes_the_rescan_refuse_instead_of_hanging(monke
         assert calls == ["terminate", "initialize"]           # Pa_Terminate not called again
     finally:
         release.set()
+
+
+def test_a_lost_microphone_hands_over_the_chunks_it_delivered_before_saying_so():
+    """The reader thread queued chunks, then found the device gone: read() gives those chunks first
+    (the recording keeps the last words before the loss), then raises the loss."""
+    import queue
+
+    from bodyformer.realtime.sources import Chunk, MicrophoneLost, MicSource
+
+    mic = MicSource.__new__(MicSource)          # the reader's hand-off only: no device opened
+    mic._chunks = queue.Queue()
+    for i in range(3):
+        mic._chunks.put(Chunk(np.full(320, i, np.float32), 1_000 * i, 320 * i))
+    mic._error = MicrophoneLost("usb headset", "the audio system closed the stream")
+    got = [mic.read(0.01).sample_index for _ in range(3)]
+    assert got == [0, 320, 640]
+    with pytest.raises(MicrophoneLost):
+        mic.read(0.01)
