@@ -15,7 +15,8 @@ Conventions:
   rotations and a lerp of their roots, so it needs frame k+1, which costs one more model frame:
   tick u leaves at ``pts(u) + delay_ns + FRAME_NS``, ``pts(u) = pts_k + frac(u) * FRAME_NS``.
 - ``pts_k`` is the offered frame's own pts when known (so drift corrections of the capture clock are
-  followed); a frame not yet offered is extrapolated from the newest offered one at 50 ms a frame.
+  followed); a frame not yet offered is extrapolated from the newest offered one (in time or late)
+  at 50 ms a frame.
 - If a tick's poses are not there at its time, an underrun is counted, nothing waits, and the tick
   shows the newest pose there is of a frame up to its own: a pose that arrived after its tick
   (counted as ``late``) if there is one newer than the last sent, else the last pose sent again.
@@ -178,7 +179,11 @@ class PlayoutScheduler:
         pose = self._poses.get(k)
         if pose is not None:
             return pose.pts_ns
-        ref = (self._newest.frame, self._newest.pts_ns) if self._newest is not None else self._anchor
+        # from the newest pose offered, in time or late (poses that stay late still carry the
+        # capture clock's drift corrections), else from the start
+        known = [p for p in (self._newest, self._newest_late) if p is not None]
+        newest = max(known, key=lambda p: p.frame) if known else None
+        ref = (newest.frame, newest.pts_ns) if newest is not None else self._anchor
         return ref[1] + (k - ref[0]) * FRAME_NS
 
     def send_ns_of_tick(self, tick: int) -> int:

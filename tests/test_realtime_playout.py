@@ -169,3 +169,15 @@ def test_without_an_end_the_tick_after_the_newest_frame_waits_for_the_next_one()
         sched.offer(_pose(k))
     outs = sched.poll(PTS0_NS + 4 * FRAME_NS + FRAME_NS // 2)   # u <= 10/3 is due
     assert outs[-1].frame == 3 and outs[-1].underrun          # frame 4 may still come
+
+
+def test_while_poses_stay_late_the_schedule_follows_their_drift_corrected_pts():
+    """Poses late by more than the delay never enter the in-time table; the schedule of the ticks
+    to come is extrapolated from the newest of them, so a capture clock's correction still counts."""
+    sched = PlayoutScheduler(DELAY_NS, out_fps=20)
+    sched.offer(_pose(0))
+    sched.poll(PTS0_NS + 10 * FRAME_NS + DELAY_NS)       # ticks 0-10 went out: frames 1-10 are late
+    late = _pose(10)
+    late.pts_ns += 3_000_000                              # the capture clock moved it by 3 ms
+    sched.offer(late)
+    assert sched.next_send_ns() == late.pts_ns + FRAME_NS + DELAY_NS
