@@ -42,6 +42,9 @@ def frechet_distance(feat_a: np.ndarray, feat_b: np.ndarray) -> float:
 
 
 def maje_cm(pos_a_m: np.ndarray, pos_b_m: np.ndarray) -> float:
+    """Mean absolute joint error, cm: |a - b| averaged over frames, joints AND the x, y, z
+    coordinates (the GENEA form), not the mean per-joint distance (which is sqrt(3) to 3 times
+    as large; the diversity column is such a distance). (F, J, 3) positions in metres; the shorter length counts."""
     n = min(len(pos_a_m), len(pos_b_m))
     return float(np.abs(pos_a_m[:n] - pos_b_m[:n]).mean() * 100.0)
 
