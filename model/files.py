@@ -114,6 +114,12 @@ def check_writable_file(path, flag: str) -> Path:
     path = Path(path)
     if path.is_dir():
         raise UserError(f"{flag} {path} is a folder; give the name of a file to write")
+    if path.exists() and not path.is_file():      # a device (/dev/null, /dev/full): written in place
+        try:
+            os.close(os.open(path, os.O_WRONLY | os.O_NONBLOCK))
+        except OSError as exc:
+            raise UserError(f"{flag} {path}: cannot write to it ({exc.strerror})") from None
+        return path
     existing = path.parent
     while not existing.exists() and existing != existing.parent:
         existing = existing.parent

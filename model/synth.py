@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
-from bodyformer.model.files import atomic_output
+from bodyformer.model.files import atomic_output, check_writable_file
 from bodyformer.model.options import add_seed_argument
 from bodyformer.model.variety import DEFAULT_VARIETY, add_variety_argument, check_variety
 
@@ -55,8 +55,9 @@ def load_model(path=None):
 
     path = Path(path) if path else default_checkpoint_path()
     if not path.is_file():
-        raise UserError(f"checkpoint {path} does not exist; pass --checkpoint FILE "
-                        "(train one with `bodyformer train`)")
+        made_by = ("`make offline-model` makes it" if path.as_posix().endswith("runs/offline/model.pt")
+                   else "train one with `bodyformer train`, or leave --checkpoint out for the bundled model")
+        raise UserError(f"checkpoint {path} does not exist; pass --checkpoint FILE ({made_by})")
     torch.set_num_threads(max(1, int(os.environ.get("BODYFORMER_THREADS", "1"))))
     return load_checkpoint(path)
 
@@ -129,16 +130,23 @@ def write_output(path: Path, ckpt, poses: np.ndarray, modes: np.ndarray) -> None
 
     decoder = PoseDecoder(ckpt.skeleton)
     clip = decoder.clip(poses)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{path}: cannot make its folder ({exc.strerror}); give a path in a folder you "
+                        f"can write to") from None
     if path.suffix.lower() == ".bvh":
         write_bvh(path, clip_to_bvh(clip, decoder.units_m))
         return
+    from bodyformer.model.motion.humanoid import VRM_NAMES
+
     hips, bones = decoder.humanoid(clip)
-    with atomic_output(path, "w") as f:
+    with atomic_output(path, "w") as f:      # the format: docs/clients.md, "synth's JSONL"
         for k in range(len(poses)):
             f.write(json.dumps({"frame": k, "time_s": k / 20, "mode": ["NS", "SS", "LS"][int(modes[k])],
-                                "root": [round(float(v), 5) for v in hips[k]],
-                                "humanoid": {b: [round(float(v), 5) for v in q[k]] for b, q in bones.items()},
+                                "hips_m": [round(float(v), 5) for v in hips[k]],
+                                "humanoid": {VRM_NAMES[b]: [round(float(v), 5) for v in q[k]]
+                                             for b, q in bones.items()},
                                 "pose": [round(float(v), 5) for v in poses[k]]}) + "\n")
 
 
@@ -152,9 +160,12 @@ def speed_ratio(ckpt, poses, modes) -> dict:
 
 
 def run(args) -> int:
+    if not args.out:
+        raise UserError("-o needs a file name ending in .bvh or .jsonl")
     out = Path(args.out)
     if out.suffix.lower() not in (".bvh", ".jsonl"):
         raise UserError(f"output {out} must end in .bvh or .jsonl")
+    check_writable_file(out, "-o")                # before the work, not after it
     variety = check_variety(args.variety)
     ckpt = load_model(args.checkpoint)
     audio = read_audio(args.audio)

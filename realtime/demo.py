@@ -15,11 +15,11 @@ DEMO_CLIP = Path(__file__).resolve().parents[1] / "model" / "assets" / "demo.wav
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--out", default="demo-out", help="folder for demo.bvh, demo.jsonl, summary.json")
+    parser.add_argument("--out", default="demo-out", help="folder for demo.bvh, demo.jsonl, summary.json (default demo-out, made if missing)")
     parser.add_argument("--loop", action="store_true", help="keep replaying the clip (Ctrl-C stops)")
-    parser.add_argument("--ws", default="127.0.0.1:8765", help="WebSocket + viewer HOST:PORT")
-    parser.add_argument("--vmc", default="127.0.0.1:39539", help="VMC receiver HOST:PORT")
-    parser.add_argument("--fps", type=int, default=60, choices=(20, 30, 60), help="VMC rate")
+    parser.add_argument("--ws", default="127.0.0.1:8765", help="WebSocket + viewer HOST:PORT (default 127.0.0.1:8765)")
+    parser.add_argument("--vmc", default="127.0.0.1:39539", help="VMC receiver HOST:PORT (default 127.0.0.1:39539)")
+    parser.add_argument("--fps", type=int, default=60, choices=(20, 30, 60), help="VMC rate (default 60)")
     parser.add_argument("--checkpoint", help="model file (default: the bundled checkpoint)")
     parser.add_argument("--asr", default="auto", choices=("auto", "whisper", "pocketsphinx", "none"),
                         help="speech recogniser (default auto: Whisper when installed, else pocketsphinx)")

@@ -22,6 +22,7 @@ With --fast (a WAV as fast as possible) there is no schedule: each pose is sent 
 from __future__ import annotations
 
 import math
+import os
 import sys
 import threading
 import time
@@ -32,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
+from bodyformer.model.files import check_writable_file
 from bodyformer.model.variety import DEFAULT_VARIETY, check_variety
 from bodyformer.realtime.clock import SampleTimeline
 from bodyformer.realtime.histogram import Histogram
@@ -48,6 +50,7 @@ def default_delay_ms(lookahead_ms: int) -> int:
 
 
 DEFAULT_DELAY_MS = default_delay_ms(50)
+MAX_DELAY_MS = 10_000            # the longest --delay-ms: a pose 10 s after its speech helps nobody
 STATS_INTERVAL_NS = 1_000_000_000
 LATENCY_WINDOW = 400
 KEPT_WORDS = 1000      # recognised words kept for inspection; counts and lags cover every word
@@ -241,6 +244,9 @@ class Engine:
             opts.delay_ms = default_delay_ms(opts.lookahead_ms)
         if opts.delay_ms < 0:
             raise UserError(f"--delay-ms must be 0 or more (the wait from capture to send), got {opts.delay_ms}")
+        if opts.delay_ms > MAX_DELAY_MS:
+            raise UserError(f"--delay-ms {opts.delay_ms} is longer than {MAX_DELAY_MS} ms (10 s); the delay is "
+                            f"how long after its speech a pose goes out")
         if opts.delay_ms < opts.lookahead_ms + FRAME_MS:
             raise UserError(f"--delay-ms {opts.delay_ms} is shorter than the lookahead ({opts.lookahead_ms} ms) "
                             f"plus one frame, so every pose would come too late; give at least "
@@ -248,8 +254,9 @@ class Engine:
                             f"lookahead: {default_delay_ms(opts.lookahead_ms)} ms)")
         if opts.duration_s is not None and not (math.isfinite(opts.duration_s) and opts.duration_s > 0):
             raise UserError(f"--duration-s must be a positive number of seconds, got {opts.duration_s:g}")
-        if opts.threads < 1:
-            raise UserError(f"--threads must be at least 1, got {opts.threads}")
+        cores = os.cpu_count() or 1
+        if not 1 <= opts.threads <= cores:
+            raise UserError(f"--threads must be from 1 to this machine's {cores} cores, got {opts.threads}")
         torch.set_num_threads(opts.threads)
         check_variety(opts.variety)
         self.ckpt = load_model(opts.checkpoint)
@@ -298,11 +305,13 @@ class Engine:
             self.ws.start()
         if opts.record:
             from bodyformer.realtime.outputs.record import BvhRecorder
+            output_file(opts.record, "--record", ".bvh")
             from bodyformer.model.motion.skeleton import bvh_header
             self.recorder = BvhRecorder(opts.record, bvh_header(self.outputs.skeleton, 20,
                                                                 self.outputs.decoder.units_m))
         if opts.log:
             from bodyformer.realtime.outputs.log import JsonlLog
+            output_file(opts.log, "--log")
             self.log = JsonlLog(opts.log)
 
     def _make_source(self):
@@ -311,6 +320,8 @@ class Engine:
         if self.opts.input == "mic":
             return MicSource(self.opts.device, clock=self.clock)
         path = Path(self.opts.input)
+        if path.is_dir():
+            raise UserError(f"input {path} is a folder; give a WAV file or 'mic'")
         if not path.is_file():
             raise UserError(f"input {path} does not exist; give a WAV file or 'mic'")
         return WavSource(path, realtime=not self.opts.fast, loop=self.opts.loop, clock=self.clock)
@@ -737,7 +748,9 @@ class Engine:
             "first_pose_s": (self.first_pose_ns - self.started_ns) / 1e9 if self.first_pose_ns else None,
             "words": self.words_total,
         }
-        if not self.opts.fast:
+        if self.opts.fast:            # no schedule: a pose leaves when made, before its "capture" time
+            out["e2e_latency_ms"] = out["jitter_ms"] = out["vmc"]["e2e_latency_ms"] = None
+        else:
             from bodyformer.realtime.playout import suggested_delay_ms
 
             ready = histogram_percentiles(self.pose_ready_ms)
@@ -747,6 +760,7 @@ class Engine:
                 ws["underruns"], ws["sent"])
         if self.speed_meter is not None:
             out["speaking_speed"] = self.speed_meter.result()
+        out["vmc"]["enabled"] = self.vmc is not None
         if self.vmc is not None:
             out["vmc"]["send_errors"] = self.vmc.stats.send_errors
         if self.asr is not None:
@@ -758,6 +772,20 @@ class Engine:
         if self.opts.input == "mic":
             out["mic_losses"] = self.mic_losses
         return out
+
+
+def output_file(path, flag: str, suffix: str | None = None) -> Path:
+    """An output file's path with its folders made (as `synth -o` does), or a one-sentence UserError:
+    the wrong suffix, a folder there, a place that cannot be written."""
+    path = Path(path)
+    if suffix is not None and path.suffix.lower() != suffix:
+        raise UserError(f"{flag} {path} must end in {suffix}")
+    check_writable_file(path, flag)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{flag} {path}: cannot make its folder ({exc.strerror})") from None
+    return path
 
 
 def format_summary(s: dict) -> str:
@@ -772,11 +800,20 @@ def format_summary(s: dict) -> str:
         v = s["vmc"]["e2e_latency_ms"]
         lines.append(f"latency capture->send (VMC at {s['vmc']['fps']} fps): p50 {v['p50']:.1f} ms, "
                      f"p95 {v['p95']:.1f} ms; underruns {s['vmc']['underruns']}")
-        lines.append(f"set OBS's audio sync offset to about {round(lat['p50'])} ms so voice and gestures line up")
+        offsets = f"about {round(lat['p50'])} ms for the browser viewer"
+        if s["vmc"].get("enabled") and s["vmc"]["fps"] != 20 and math.isfinite(v["p50"]):
+            offsets += f", about {round(v['p50'])} ms for a VMC app (VSeeFace, Warudo, VNyan, Unity)"
+        lines.append(f"set OBS's audio sync offset to {offsets}, so voice and gestures line up")
         if s.get("suggested_delay_ms"):
             lines.append(f"{s['underruns']} of {s['frames']} poses were not ready in time: on this machine a pose is "
                          f"ready {s['pose_ready_ms']['p99']:.0f} ms after capture (p99); "
                          f"--delay-ms {s['suggested_delay_ms']} would cover it")
+    asr = s.get("asr")
+    if asr and asr["dropped_s"] >= 0.05:
+        hint = ("--fast feeds it faster than it hears; `bodyformer synth` reads a file with every word"
+                if s["fast"] else "this machine is too slow for it beside the model")
+        lines.append(f"the speech recogniser could not keep up and skipped {asr['dropped_s']:.1f} s of the "
+                     f"{s['audio_s']:.1f} s of audio, so words are missing ({hint})")
     compute = f"{s['rtf_model']:.3f} s per second of audio" if math.isfinite(s["rtf_model"]) else "no audio"
     lines.append(f"model compute: {compute}; memory {s['rss_mb']:.0f} MB")
     if "speaking_speed" in s:

@@ -159,7 +159,9 @@ def run_engine(opts: LiveOptions, summary_json=None, summary_flag: str = "--summ
         if engine.ws is not None:
             print_err(engine.ws.describe_viewer())
         if engine.vmc is not None:
-            print_err(f"VMC: sending to {opts.vmc} at {opts.fps} fps")
+            extra = "" if opts.fps == 20 else f", {opts.delay_ms + 50} ms after the speech (one model frame " \
+                                               f"more, to interpolate)"
+            print_err(f"VMC: sending to {opts.vmc} at {opts.fps} fps{extra}")
         src = "microphone" if opts.input == "mic" else opts.input
         print_err(f"listening to {src} (lookahead {opts.lookahead_ms} ms, delay {opts.delay_ms} ms); "
                   "Ctrl-C stops")

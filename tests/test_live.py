@@ -137,6 +137,12 @@ def test_live_realtime_streams_websocket_and_vmc(tiny_dataset, tiny_checkpoint, 
     (["--summary-json", "."], "is a folder"),
     (["--summary-json", "a-file/s.json"], "a-file is a file"),
     (["--summary-json", "/proc/bodyformer-summary.json"], "cannot write in /proc"),
+    (["--delay-ms", "100000000"], "longer than 10000 ms"),   # was accepted: no stop came in time
+    (["--threads", "100000"], "--threads must be from 1"),   # was blamed on the checkpoint
+    (["--input", "."], "is a folder"),                       # was "does not exist"
+    (["--record", "motion.txt"], "must end in .bvh"),         # a BVH under another name
+    (["--record", "a-file/r.bvh"], "a-file is a file"),
+    (["--log", "a-file/l.jsonl"], "a-file is a file"),
 ])
 def test_live_bad_setups_end_in_one_sentence(tiny_checkpoint, tiny_dataset, tmp_path, extra, needle):
     (tmp_path / "a-file").write_text("not a folder")
@@ -591,3 +597,45 @@ def test_an_unexpected_error_in_the_playout_thread_ends_the_run_with_it(tiny_dat
     finally:
         engine.close()
     assert 5 <= read_bvh(tmp_path / "r.bvh").motion.shape[0] < 40     # stopped early, what was made kept
+
+
+def test_live_makes_the_folders_of_its_outputs_and_fast_runs_report_no_latency(tiny_checkpoint, tiny_dataset,
+                                                                               tmp_path):
+    """--record / --log in a folder not made yet: made, as synth -o does. --fast has no schedule, so
+    its summary JSON has no latency (it reported negative ones) and stays valid JSON."""
+    r = bf("live", "--input", tiny_dataset / "wav" / "clip00.wav", "--checkpoint", tiny_checkpoint, "--no-ws",
+           "--no-vmc", "--fast", "--asr", "none", "--record", tmp_path / "new" / "r.bvh",
+           "--log", tmp_path / "logs" / "l.jsonl", "--summary-json", tmp_path / "s.json")
+    assert r.returncode == 0, r.stderr
+    assert read_bvh(tmp_path / "new" / "r.bvh").num_frames > 0 and (tmp_path / "logs" / "l.jsonl").stat().st_size
+    summary = json.loads((tmp_path / "s.json").read_text(), parse_constant=lambda c: pytest.fail(c))
+    assert summary["e2e_latency_ms"] is None and summary["vmc"]["e2e_latency_ms"] is None
+
+
+def _summary(**over):
+    s = {"frames": 314, "audio_s": 15.7, "words": 19, "fast": False, "underruns": 0, "jitter_ms": 1.0,
+         "e2e_latency_ms": {"p50": 150.4, "p95": 152.0, "p99": 155.0},
+         "vmc": {"fps": 60, "enabled": True, "underruns": 0, "e2e_latency_ms": {"p50": 201.2, "p95": 205.0}},
+         "rtf_model": 0.25, "rss_mb": 355.0, "suggested_delay_ms": None}
+    s.update(over)
+    return s
+
+
+def test_the_obs_advice_names_the_vmc_latency_when_vmc_is_on():
+    from bodyformer.realtime.engine import format_summary
+
+    assert ("set OBS's audio sync offset to about 150 ms for the browser viewer, about 201 ms for a VMC app"
+            in format_summary(_summary()))
+    no_vmc = _summary(vmc={**_summary()["vmc"], "enabled": False})
+    assert "about 150 ms for the browser viewer, so voice" in format_summary(no_vmc)
+
+
+def test_a_recogniser_that_skipped_audio_is_named_in_the_summary():
+    from bodyformer.realtime.engine import format_summary
+
+    asr = {"backend": "whisper", "processed_s": 4.6, "dropped_s": 11.1, "errors": 0}
+    fast = format_summary(_summary(fast=True, e2e_latency_ms=None, asr=asr))
+    assert "skipped 11.1 s of the 15.7 s of audio, so words are missing (--fast" in fast
+    slow = format_summary(_summary(asr={**asr, "dropped_s": 4.8}))
+    assert "skipped 4.8 s" in slow and "too slow for it beside the model" in slow
+    assert "skipped" not in format_summary(_summary(asr={**asr, "dropped_s": 0.0}))

@@ -59,3 +59,13 @@ def test_convert_truncated_file_names_the_line(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "line 11" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_convert_wants_a_bvh_name_and_a_sane_rate(tmp_path):
+    src = tmp_path / "in.bvh"                  # never read: both are refused first
+    for extra, needle in (([str(tmp_path / "o.txt")], "must end in .bvh"),
+                          ([str(tmp_path / "o.bvh"), "--fps", "1e9"], "at most 10000")):
+        proc = subprocess.run(_cli() + ["motion", "convert", str(src), *extra], capture_output=True, text=True,
+                              timeout=120)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1 and needle in lines[0], proc.stderr

@@ -367,3 +367,26 @@ def test_publish_before_start_and_after_stop_is_harmless():
     srv.stop()
     srv.publish(_pose(1))
     assert srv.client_count == 0
+
+
+def test_at_stop_a_client_gets_the_last_messages_then_a_close_frame(viewer_dir):
+    """The end of a run is not a lost connection: the last pose published reaches the client, then
+    a close frame with 1001 (the stream ended); before, the connection was cut (no close frame)."""
+    from websockets.exceptions import ConnectionClosedOK
+
+    srv = WsServer("127.0.0.1", 0, hello=synthetic_hello(), static_dir=viewer_dir)
+    srv.start()
+
+    async def run():
+        async with connect(f"ws://127.0.0.1:{srv.port}/") as ws:
+            assert json.loads(await ws.recv())["type"] == "hello"
+            for k in range(3):
+                srv.publish(_pose(k))
+            await asyncio.to_thread(srv.stop)
+            got = []
+            with pytest.raises(ConnectionClosedOK):
+                while True:
+                    got.append(json.loads(await ws.recv())["frame"])
+            return got, ws.close_code, ws.close_reason
+    got, code, reason = asyncio.run(run())
+    assert got == [0, 1, 2] and code == 1001 and reason == "the pose stream ended"

@@ -57,3 +57,36 @@ def test_synth_offline_with_a_streaming_checkpoint_says_how_to_get_an_offline_on
     assert r.returncode == 2, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "make offline-model" in r.stderr, r.stderr
     assert not (tmp_path / "o.bvh").exists()
+
+
+def test_synth_refuses_an_unwritable_output_before_the_work(tiny_dataset, tiny_checkpoint, tmp_path):
+    """It used to compute the whole clip (32 s for the demo) and then fail to write, or give an OSError
+    traceback for a folder it could not make."""
+    (tmp_path / "a-file").write_text("not a folder")
+    wav = tiny_dataset / "wav" / "clip01.wav"
+    for out, needle in ((tmp_path / "a-file" / "o.bvh", "a-file is a file"),
+                        (tmp_path / "a-file" / "sub" / "o.jsonl", "a-file is a file"),
+                        ("/proc/bodyformer-synth.bvh", "cannot write in /proc"), ("", "-o needs a file name")):
+        r = synth(wav, "--checkpoint", tiny_checkpoint, "-o", out)
+        assert r.returncode == 2, r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr, r.stderr
+    r = synth(wav, "--offline", "--checkpoint", tmp_path / "runs" / "offline" / "model.pt", "-o", tmp_path / "o.bvh")
+    assert r.returncode == 2 and "`make offline-model` makes it" in r.stderr, r.stderr
+
+
+def test_synth_jsonl_names_the_humanoid_bones_as_the_websocket_stream_does(tiny_dataset, tiny_checkpoint, tmp_path):
+    import json
+
+    out = tmp_path / "new" / "o.jsonl"                       # its folder is made
+    r = synth(tiny_dataset / "wav" / "clip01.wav", "--checkpoint", tiny_checkpoint, "-o", out, "--seed", 1)
+    assert r.returncode == 0, r.stderr
+    frames = [json.loads(line) for line in out.read_text().splitlines()]
+    bvh = tmp_path / "o.bvh"
+    assert synth(tiny_dataset / "wav" / "clip01.wav", "--checkpoint", tiny_checkpoint, "-o", bvh, "--seed", 1).returncode == 0
+    assert len(frames) == read_bvh(bvh).num_frames and frames[3]["frame"] == 3 and frames[3]["time_s"] == 0.15
+    first = frames[0]
+    assert {"hips", "leftUpperArm", "rightLowerArm", "head"} <= set(first["humanoid"])
+    assert len(first["hips_m"]) == 3 and first["mode"] in ("NS", "SS", "LS")
+    for q in first["humanoid"].values():
+        assert abs(np.linalg.norm(q) - 1) < 1e-3

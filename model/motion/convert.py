@@ -6,6 +6,7 @@ translations linearly (resample.py). Without --fps the frame rate is kept.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import sys
 
 from bodyformer.model.errors import UserError
@@ -24,7 +25,9 @@ def run(args: argparse.Namespace) -> int:
     from bodyformer.model.motion.skeleton import clip_from_bvh, clip_to_bvh
 
     if args.fps is not None and not (args.fps > 0 and args.fps <= 10000):
-        raise UserError(f"--fps must be a positive frame rate, got {args.fps:g}")
+        raise UserError(f"--fps must be a frame rate above 0 and at most 10000, got {args.fps:g}")
+    if Path(args.output).suffix.lower() != ".bvh":
+        raise UserError(f"output {args.output} must end in .bvh")
     bvh = read_bvh(args.input)
     if bvh.num_frames == 0:
         raise UserError(f"{args.input}: has no frames to convert")

@@ -73,6 +73,7 @@ MAX_CLIENT_MESSAGE_BYTES = 4096
 MAX_CLIENT_MESSAGES_PER_S = 50
 SOCKET_SNDBUF_BYTES = 64 * 1024   # small kernel buffer, so backpressure shows within a few frames
 START_TIMEOUT_S = 10.0
+CLOSE_AT_STOP_S = 1.0      # at stop: at most this long for the clients' last messages and close frames
 
 # The viewer's files: clients/web beside realtime/ in the repository. A `pip install` of the package
 # does not carry them (the page lives in the checkout, its libraries come from `make web`).
@@ -424,9 +425,13 @@ class WsServer:
 
     def start(self) -> None:
         ready, failure = threading.Event(), []
-        self._thread = threading.Thread(target=self._run, args=(ready, failure),
-                                        name="bodyformer-ws", daemon=True)
-        self._thread.start()
+        thread = threading.Thread(target=self._run, args=(ready, failure), name="bodyformer-ws", daemon=True)
+        try:
+            thread.start()
+        except RuntimeError as exc:          # "can't start new thread": the process is out of threads
+            raise UserError(f"cannot start the WebSocket server ({exc}); this process has too many "
+                            f"threads (check --threads).") from None
+        self._thread = thread
         if not ready.wait(START_TIMEOUT_S):
             raise UserError(f"the WebSocket server on {self.host}:{self.port} did not start within "
                             f"{START_TIMEOUT_S:.0f} s: check that the address is local and free.")
@@ -499,9 +504,28 @@ class WsServer:
         ready.set()
         await self._stopped.wait()
         server.close(close_connections=False)
+        # each client gets what was queued for it, then a close frame (1001: the stream ended), so
+        # a client can tell the end from a lost connection; one that does not answer is cut off
+        closing = [asyncio.create_task(self._close_client(c)) for c in list(self._clients)]
+        if closing:
+            await asyncio.wait(closing, timeout=CLOSE_AT_STOP_S)
         for client in list(self._clients):
             self._abort(client)
         await server.wait_closed()
+
+    async def _close_client(self, client: _Client) -> None:
+        try:
+            async with asyncio.timeout(CLOSE_AT_STOP_S / 2):
+                while len(client.queue):                  # the sender drains it
+                    await asyncio.sleep(0.01)
+        except TimeoutError:
+            pass
+        for task in client.tasks:
+            task.cancel()
+        try:
+            await client.connection.close(1001, "the pose stream ended")
+        except Exception:  # noqa: BLE001 - gone already: nothing to close
+            pass
 
     def _bind_error(self, exc: OSError) -> UserError:
         where = f"{self.host}:{self.port}"
