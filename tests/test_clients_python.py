@@ -204,3 +204,336 @@ def test_vmc_stats_flag_int_arguments_and_non_unit_quaternions():
     stats.feed(msg.build().dgram, 0.1)
     summary = stats.summary()
     assert summary["bad_argument_types"] == 1 and summary["non_unit_quaternions"] == 1
+
+
+# ---------------------------------------------------------------- the stream's end, bad options, bad paths
+
+class FakeStream:
+    """A WebSocket server on 127.0.0.1 that sends each client the replayer's synthetic hello, then
+    `poses` poses (None: until the client goes) at `fps`, waits for `release` (if given), and ends:
+    "close" (a close frame, 1001), "drop" (the TCP connection cut, no close frame) or "hold" (it waits
+    for the client). `connections` and `sent` count what happened."""
+
+    def __init__(self, poses: int | None = 10, end: str = "close", fps: float = 100.0, release=None):
+        import threading
+
+        self.poses, self.end, self.fps, self.release = poses, end, fps, release
+        self.connections = self.sent = 0
+        self.port = None
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    @property
+    def url(self) -> str:
+        return f"ws://127.0.0.1:{self.port}/"
+
+    def __enter__(self) -> "FakeStream":
+        self._thread.start()
+        assert self._ready.wait(10), "the fake stream did not start"
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.release is not None:
+            self.release.set()
+        self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(10)
+
+    def _run(self) -> None:
+        import asyncio
+
+        self._loop = asyncio.new_event_loop()
+        self._loop.run_until_complete(self._main())
+        self._loop.close()
+
+    async def _main(self) -> None:
+        import asyncio
+
+        from websockets.asyncio.server import serve
+
+        self._stop = asyncio.Event()
+        async with serve(self._handler, "127.0.0.1", 0) as server:
+            self.port = server.sockets[0].getsockname()[1]
+            self._ready.set()
+            await self._stop.wait()
+
+    async def _handler(self, connection) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        self.connections += 1
+        try:
+            await self._stream(connection)
+        except ConnectionClosed:                 # the client went first
+            pass
+
+    async def _stream(self, connection) -> None:
+        import asyncio
+        import itertools
+
+        from bodyformer.realtime.outputs.replay import synthetic_frames, synthetic_hello
+
+        await connection.send(json.dumps(synthetic_hello()))
+        frames = synthetic_frames()
+        for k in itertools.count() if self.poses is None else range(self.poses):
+            now = time.monotonic_ns()
+            await connection.send(json.dumps(next(frames)(k, now - 80_000_000, now)))
+            self.sent += 1
+            await asyncio.sleep(1 / self.fps)
+        if self.release is not None:
+            await asyncio.get_running_loop().run_in_executor(None, self.release.wait)
+        if self.end == "close":
+            await connection.close(1001, "the pose stream ended")
+        elif self.end == "drop":
+            connection.transport.abort()
+        else:
+            await connection.wait_closed()
+
+
+def _one_line_error(result: subprocess.CompletedProcess) -> str:
+    """The one line a refused run prints: exit status 2, one line on stderr, no traceback."""
+    assert result.returncode == 2, (result.returncode, result.stderr)
+    assert "Traceback" not in result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    return lines[0]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("end, status", [("close", 0), ("drop", 1)])
+def test_subscriber_keeps_everything_when_the_server_ends_the_stream(tmp_path, end, status):
+    """Fewer poses than --count, then the server ends: one line, the BVH and JSONL written; exit 0
+    after a close frame, 1 when the connection was cut without one."""
+    from bodyformer.model.motion.bvh import read_bvh
+
+    bvh, jsonl = tmp_path / "new" / "rec.bvh", tmp_path / "rec.jsonl"        # new/: made when written
+    with FakeStream(poses=12, end=end) as server:
+        result = _run("subscriber.py", "--url", server.url, "--bvh", str(bvh), "--jsonl", str(jsonl),
+                      "--count", "1000", "--quiet")
+    assert result.returncode == status, result.stderr
+    assert "Traceback" not in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert ("server closed the stream" if end == "close" else "connection to the server was lost") \
+        in result.stderr
+    assert read_bvh(bvh).num_frames == 12
+    kinds = [json.loads(line)["type"] for line in jsonl.read_text().splitlines()]
+    assert kinds == ["hello"] + ["pose"] * 12
+
+
+def test_subscriber_against_the_replay_server_that_stops(tmp_path):
+    """`python -m bodyformer.realtime.outputs.replay --seconds S` ending under a subscriber."""
+    from bodyformer.model.motion.bvh import read_bvh
+
+    port = _free_port()
+    replay = subprocess.Popen([sys.executable, "-m", "bodyformer.realtime.outputs.replay",
+                               "--port", str(port), "--seconds", "3"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        replay.stdout.readline()                          # it prints the viewer's address once it listens
+        bvh = tmp_path / "end.bvh"
+        result = _run("subscriber.py", "--url", f"ws://127.0.0.1:{port}/", "--bvh", str(bvh), "--quiet")
+    finally:
+        if replay.poll() is None:
+            replay.wait(10)
+    assert result.returncode == 0, result.stderr
+    assert "Traceback" not in result.stderr and "server closed the stream" in result.stderr
+    assert read_bvh(bvh).num_frames > 10
+
+
+@pytest.mark.parametrize("end, status", [("close", 0), ("drop", 1)])
+def test_latency_probe_reports_what_it_measured_when_the_server_ends(end, status):
+    with FakeStream(poses=15, end=end) as server:
+        result = _run("latency_probe.py", "--url", server.url, "--count", "1000", "--json")
+    assert result.returncode == status, result.stderr
+    assert "Traceback" not in result.stderr
+    assert ("server closed the stream" if end == "close" else "connection to the server was lost") \
+        in result.stderr
+    report = json.loads(result.stdout)
+    assert report["poses"] == 15 and report["latency_ms"]["p50"] >= 79
+    assert report["ended"] == ("server closed" if end == "close" else "connection lost")
+
+
+def _interrupted(script: str, *args: str) -> tuple[int, str, str]:
+    """Run a client against an endless stream, Ctrl-C it once 10 poses are out: (status, stdout, stderr)."""
+    import signal
+
+    with FakeStream(poses=None, end="hold", fps=50) as server:
+        proc = subprocess.Popen([sys.executable, str(CLIENTS / script), "--url", server.url, *args],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 30
+            while server.sent < 10 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.3)
+            proc.send_signal(signal.SIGINT)
+            out, err = proc.communicate(timeout=20)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    return proc.returncode, out, err
+
+
+def test_latency_probe_prints_the_partial_result_on_ctrl_c():
+    status, out, err = _interrupted("latency_probe.py", "--count", "100000", "--json")
+    assert status == 130, err
+    assert "Traceback" not in err and "interrupted" in err
+    report = json.loads(out)
+    assert report["poses"] >= 5 and report["ended"] == "interrupted"
+    assert report["latency_ms"]["p50"] >= 79
+
+
+def test_subscriber_writes_its_recording_on_ctrl_c(tmp_path):
+    from bodyformer.model.motion.bvh import read_bvh
+
+    bvh, jsonl = tmp_path / "rec.bvh", tmp_path / "rec.jsonl"
+    status, _, err = _interrupted("subscriber.py", "--bvh", str(bvh), "--jsonl", str(jsonl), "--quiet")
+    assert status == 130, err
+    assert "Traceback" not in err and "interrupted" in err
+    poses = [line for line in jsonl.read_text().splitlines() if json.loads(line)["type"] == "pose"]
+    assert len(poses) >= 5 and read_bvh(bvh).num_frames == len(poses)
+
+
+def test_subscriber_starts_a_new_bvh_for_a_new_skeleton_and_keeps_both(tmp_path):
+    from argparse import Namespace
+
+    from bodyformer.realtime.outputs.replay import synthetic_hello
+
+    hello = synthetic_hello()
+    other = json.loads(json.dumps(hello))
+    other["skeleton"]["joints"] = other["skeleton"]["joints"][:5]
+    pose = {"type": "pose", "frame": 0, "root": [0, 1, 0],
+            "rot": [[0, 0, 0, 1]] * len(hello["skeleton"]["joints"])}
+    small_pose = {**pose, "rot": pose["rot"][:5]}
+    recorder = subscriber.Recorder(Namespace(jsonl=None, bvh=tmp_path / "rec.bvh", bvh_scale=100.0))
+    assert recorder.open()
+    for msg in (hello, pose, pose, hello, pose, other, small_pose):     # the same hello again: one file
+        recorder.message(msg)
+    recorder.finish()
+    assert not recorder.failed
+    first, second = (tmp_path / "rec.bvh").read_text(), (tmp_path / "rec-2.bvh").read_text()
+    assert "Frames: 3" in first and "Frames: 1" in second
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rec-2.bvh", "rec.bvh"]
+
+
+BAD_FLAGS = [
+    ("subscriber.py", ["--url", "http://127.0.0.1:8765/"], "--url"),
+    ("subscriber.py", ["--url", "foo"], "--url"),
+    ("subscriber.py", ["--url", "ws://127.0.0.1:99999/"], "--url"),
+    ("subscriber.py", ["--count", "0"], "--count"),
+    ("subscriber.py", ["--count", "-1"], "--count"),
+    ("subscriber.py", ["--seconds", "0"], "--seconds"),
+    ("subscriber.py", ["--bvh-scale", "0"], "--bvh-scale"),
+    ("subscriber.py", ["--bvh-scale", "-100"], "--bvh-scale"),
+    ("subscriber.py", ["--bvh-scale", "nan"], "--bvh-scale"),
+    ("latency_probe.py", ["--url", "http://127.0.0.1:8765/"], "--url"),
+    ("latency_probe.py", ["--url", "foo"], "--url"),
+    ("latency_probe.py", ["--count", "0"], "--count"),
+    ("latency_probe.py", ["--count", "-1"], "--count"),
+    ("latency_probe.py", ["--seconds", "-1"], "--seconds"),
+    ("vmc_receiver.py", ["--port", "99999"], "--port"),
+    ("vmc_receiver.py", ["--port", "-5"], "--port"),
+    ("vmc_receiver.py", ["--interval", "0"], "--interval"),
+    ("vmc_receiver.py", ["--interval", "-1"], "--interval"),
+    ("vmc_receiver.py", ["--seconds", "0"], "--seconds"),
+]
+
+
+@pytest.mark.parametrize("script, args, flag", BAD_FLAGS,
+                         ids=[f"{s[:-3]} {' '.join(a)}" for s, a, _ in BAD_FLAGS])
+def test_clients_refuse_bad_options_in_one_line(script, args, flag):
+    # the other options point at a free port on 127.0.0.1, so an option that is wrongly taken cannot
+    # reach anything else (and cannot hang: nothing listens there, and vmc_receiver stops after 1 s)
+    port = str(_free_port())
+    if script == "vmc_receiver.py":
+        extra = (["--port", port] if flag != "--port" else []) + \
+            (["--seconds", "1"] if flag != "--seconds" else [])
+    else:
+        extra = ["--url", f"ws://127.0.0.1:{port}/"] if flag != "--url" else []
+    line = _one_line_error(_run(script, *args, *extra, timeout=20))
+    assert flag in line
+
+
+@pytest.fixture
+def unwritable_folder(tmp_path):
+    """A folder that refuses new files: a chmod 555 one, or /proc where root writes in it anyway."""
+    folder = tmp_path / "readonly"
+    folder.mkdir()
+    folder.chmod(0o555)
+    try:
+        if os.access(folder, os.W_OK):
+            if not Path("/proc").is_dir():
+                pytest.skip("no folder here refuses new files")
+            yield Path("/proc")
+        else:
+            yield folder
+    finally:
+        folder.chmod(0o755)
+
+
+@pytest.mark.parametrize("flag", ["--bvh", "--jsonl"])
+@pytest.mark.parametrize("where", ["under a file", "under a file, deeper", "a folder", "unwritable folder"])
+def test_subscriber_refuses_an_output_it_cannot_write_before_connecting(tmp_path, unwritable_folder,
+                                                                         flag, where):
+    plain = tmp_path / "plain.txt"
+    plain.write_text("a file\n")
+    path = {"under a file": plain / "x.out", "under a file, deeper": plain / "sub" / "x.out",
+            "a folder": tmp_path, "unwritable folder": unwritable_folder / "sub" / "x.out"}[where]
+    with FakeStream(poses=3) as server:
+        line = _one_line_error(_run("subscriber.py", "--url", server.url, flag, str(path), "--quiet"))
+        assert server.connections == 0                 # refused before connecting
+    assert flag in line and str(path) in line
+    assert plain.read_text() == "a file\n"
+
+
+def test_subscriber_makes_a_missing_output_folder(tmp_path):
+    bvh, jsonl = tmp_path / "a" / "b" / "rec.bvh", tmp_path / "c" / "rec.jsonl"
+    with FakeStream(poses=5) as server:
+        result = _run("subscriber.py", "--url", server.url, "--bvh", str(bvh), "--jsonl", str(jsonl),
+                      "--count", "5", "--quiet")
+    assert result.returncode == 0, result.stderr
+    assert bvh.is_file() and len(jsonl.read_text().splitlines()) == 6
+
+
+def test_subscriber_keeps_the_recording_when_the_last_write_fails(tmp_path):
+    """The BVH's folder becomes a file while recording: one line says where the BVH went instead
+    (the temporary folder), exit 2, and it is whole."""
+    import threading
+
+    from bodyformer.model.motion.bvh import read_bvh
+
+    spare_dir = tmp_path / "spare"
+    spare_dir.mkdir()
+    out = tmp_path / "out"
+    out.mkdir()
+    release = threading.Event()
+    with FakeStream(poses=8, end="close", release=release) as server:
+        proc = subprocess.Popen([sys.executable, str(CLIENTS / "subscriber.py"), "--url", server.url,
+                                 "--bvh", str(out / "rec.bvh"), "--quiet"], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True,
+                                env={**os.environ, "TMPDIR": str(spare_dir)})
+        try:
+            deadline = time.monotonic() + 30
+            while server.sent < 8 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.5)
+            out.rmdir()
+            out.write_text("now a file\n")
+            release.set()
+            _, err = proc.communicate(timeout=20)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert proc.returncode == 2, err
+    assert "Traceback" not in err and "cannot write" in err
+    spares = list(spare_dir.glob("subscriber-*rec.bvh"))
+    assert len(spares) == 1 and str(spares[0]) in err
+    assert read_bvh(spares[0]).num_frames == 8
+
+
+def test_vmc_receiver_says_no_datagrams_yet():
+    result = _run("vmc_receiver.py", "--port", str(_free_port()), "--seconds", "0.5", "--interval", "0.2")
+    assert result.returncode == 0, result.stderr
+    assert "None" not in result.stdout and "no datagrams" in result.stdout

@@ -8,11 +8,15 @@ and ignored (python-osc's dispatcher would sleep until it), and every datagram i
 does not parse is counted as bad and dropped, never fatal. Reports, every --interval seconds and at the
 end: datagrams and bytes (min / max sizes, how many exceed 1,472 bytes), frames (/VMC/Ext/T or
 /VMC/Ext/OK) per second, each /VMC/Ext/Bone/Pos bone name with its count, and quaternions that are
-not unit length or messages whose arguments are not the VMC types. Needs only Python 3.10+.
+not unit length or messages whose arguments are not the VMC types ("no datagrams yet" while nothing
+has come). Exit status 0 at the end of --seconds or on Ctrl-C (after the last report), 2 for a bad
+option (--port outside 1-65535, --interval or --seconds not above 0) or a port it cannot listen on.
+Needs only Python 3.10+.
 """
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import math
 import socket
@@ -167,7 +171,10 @@ class VmcStats:
         }
 
 
-def print_report(summary: dict, out=sys.stdout) -> None:
+def print_report(summary: dict, out=sys.stdout, final: bool = False) -> None:
+    if not summary["datagrams"]:
+        print("no datagrams received" if final else "no datagrams yet", file=out, flush=True)
+        return
     rate = summary["frames_per_s"]
     print(f"{summary['datagrams']} datagrams ({summary['bad_datagrams']} bad), sizes "
           f"{summary['size_min']}-{summary['size_max']} B ({summary['oversized_datagrams']} over "
@@ -182,21 +189,49 @@ def print_report(summary: dict, out=sys.stdout) -> None:
     out.flush()
 
 
-def main(argv: list[str] | None = None) -> int:
+class UsageError(Exception):
+    """A bad option: one sentence, exit status 2."""
+
+
+def parse_args(argv: list[str] | None):
     parser = argparse.ArgumentParser(description="Receive VMC (OSC over UDP) like a VMC app and report "
-                                                 "which bones arrive, how often, and packet sizes.")
+                                                 "which bones arrive, how often, and packet sizes.",
+                                     epilog="Exit status: 0 at the end of --seconds or on Ctrl-C (the last "
+                                            "report is printed); 2 for a bad option or a port it cannot "
+                                            "listen on.")
     parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"UDP port (default {DEFAULT_PORT})")
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT,
+                        help=f"UDP port, 1 to 65535 (default {DEFAULT_PORT})")
     parser.add_argument("--seconds", type=float, help="stop after this long (default: until Ctrl-C)")
-    parser.add_argument("--interval", type=float, default=2.0, help="seconds between reports (default 2)")
+    parser.add_argument("--interval", type=float, default=2.0,
+                        help="seconds between reports, above 0 (default 2)")
     parser.add_argument("--json", action="store_true", help="print only a JSON summary at the end")
     args = parser.parse_args(argv)
-    sock = socket.socket(socket.AF_INET6 if ":" in args.host else socket.AF_INET, socket.SOCK_DGRAM)
+    if not 1 <= args.port <= 65535:
+        raise UsageError(f"--port must be a UDP port from 1 to 65535, got {args.port}")
+    if not (math.isfinite(args.interval) and args.interval > 0):
+        raise UsageError(f"--interval must be a positive number of seconds, got {args.interval:g}")
+    if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
+        raise UsageError(f"--seconds must be a positive number of seconds, got {args.seconds:g}")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
     try:
+        args = parse_args(argv)
+    except UsageError as exc:
+        print(f"vmc_receiver: error: {exc}.", file=sys.stderr)
+        return 2
+    sock = None
+    try:
+        sock = socket.socket(socket.AF_INET6 if ":" in args.host else socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind((args.host, args.port))
     except OSError as exc:
-        print(f"vmc_receiver: error: cannot listen on {args.host}:{args.port}: {exc.strerror or exc} "
-              "(is a VMC app already using it?).", file=sys.stderr)
+        if sock is not None:
+            sock.close()
+        hint = " (is a VMC app already using it?)" if exc.errno == errno.EADDRINUSE else ""
+        print(f"vmc_receiver: error: cannot listen on {args.host}:{args.port}: {exc.strerror or exc}"
+              f"{hint}.", file=sys.stderr)
         return 2
     print(f"listening on udp://{args.host}:{args.port}", file=sys.stderr, flush=True)
     stats = VmcStats()
@@ -210,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
             wait = next_report - now
             if args.seconds is not None:
                 wait = min(wait, start + args.seconds - now)
-            sock.settimeout(max(0.01, wait))
+            sock.settimeout(min(1.0, max(0.01, wait)))
             try:
                 data = sock.recv(65535)
             except socket.timeout:
@@ -227,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(stats.summary()))
     else:
-        print_report(stats.summary())
+        print_report(stats.summary(), final=True)
     return 0
 
 
