@@ -778,9 +778,12 @@ def output_file(path, flag: str, suffix: str | None = None) -> Path:
     """An output file's path with its folders made (as `synth -o` does), or a one-sentence UserError:
     the wrong suffix, a folder there, a place that cannot be written."""
     path = Path(path)
-    if suffix is not None and path.suffix.lower() != suffix:
+    a_device = path.exists() and not path.is_file() and not path.is_dir()     # /dev/null, /dev/full
+    if suffix is not None and path.suffix.lower() != suffix and not a_device:
         raise UserError(f"{flag} {path} must end in {suffix}")
     check_writable_file(path, flag)
+    if a_device:
+        return path
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
