@@ -410,4 +410,6 @@ def test_stopping_a_recogniser_with_more_queued_than_the_pipe_holds_lets_it_end_
     finally:
         asr.stop(timeout_s=5.0)
     assert asr._proc.exitcode == 0, asr._proc.exitcode          # -9: it had to be killed
-    assert asr.stats.processed_s == pytest.approx(2000 * 0.02, abs=0.5)
+    # its last stats messages were read: they count all but the recogniser thread's own backlog (< 2 s)
+    s = asr.stats
+    assert s.processed_s + s.dropped_s >= 2000 * 0.02 - 2.5, (s.processed_s, s.dropped_s)
