@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bodyformer.realtime.outputs.replay import (SYNTHETIC_SKELETON, axis_angle_quat,
+from bodyformer.realtime.outputs.replay import (SYNTHETIC_SKELETON, axis_angle_quat, quat_mul,
                                                synthetic_hello, synthetic_pose)
 from bodyformer.realtime.outputs.ws import STATIC_DIR, WsServer, make_pose_message, make_stats_message
 
@@ -78,7 +78,9 @@ class ControlledStream:
         self.server = WsServer("127.0.0.1", port, hello=synthetic_hello())
         self.server.start()
         self.hold: dict[str, tuple] = {}        # VRM bone name -> quaternion held there
+        self.drop: set[str] = set()              # VRM bone names left out of the poses' `humanoid`
         self.extra: list[dict] = []              # raw messages to send once, in order
+        self.silent = False                      # send nothing (a stalled connection)
         self.frame = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -92,6 +94,8 @@ class ControlledStream:
         names = [name for name, *_ in SYNTHETIC_SKELETON]
         humanoid_of = {name: h for name, _, _, h in SYNTHETIC_SKELETON}
         while not self._stop.wait(0.05):
+            if self.silent:
+                continue
             if self.extra:      # one a tick: a burst of poses would be thinned by newest-pose-wins
                 self.server.publish(self.extra.pop(0))
             mode, root, rot = synthetic_pose(self.frame)
@@ -101,10 +105,16 @@ class ControlledStream:
             now = time.monotonic_ns()
             self.server.publish(make_pose_message(self.frame, now - 90_000_000, now, mode, root,
                                                   [rot[n] for n in names],
-                                                  {humanoid_of[n]: rot[n] for n in names}))
+                                                  {humanoid_of[n]: rot[n] for n in names
+                                                   if humanoid_of[n] not in self.drop}))
             if self.frame % 10 == 0:
                 self.server.publish(make_stats_message({"p50": 90, "p95": 95, "p99": 99}, 0, 20, mode))
             self.frame += 1
+
+    def drop_connections(self):
+        """Cut every client off without a close frame, as a lost network does (the browser sees 1006)."""
+        server = self.server
+        server._loop.call_soon_threadsafe(lambda: [server._abort(c) for c in list(server._clients)])
 
     def stop(self):
         self._stop.set()
@@ -148,6 +158,23 @@ def _region_change(a: np.ndarray, b: np.ndarray) -> float:
 
 def _quat_close(a, b, tol: float = 2e-3) -> bool:
     return a is not None and abs(abs(float(np.dot(a, b))) - 1.0) < tol
+
+
+def _bone(page, name: str, raw: bool = False):
+    return page.evaluate(f"window.bodyformerViewer.{'rawBoneQuaternion' if raw else 'boneQuaternion'}('{name}')")
+
+
+def _wait_bone(page, name: str, target, seconds: float = 10):
+    """The avatar's normalized rotation of a bone once it is close to target (or at the deadline)."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and not _quat_close(_bone(page, name), target):
+        time.sleep(0.05)
+    return _bone(page, name)
+
+
+def _serve_vrm(page, path: str, body: bytes):
+    page.route(lambda url: urllib.parse.urlsplit(url).path == path,
+               lambda route: route.fulfill(body=body, content_type="model/gltf-binary"))
 
 
 # ---------------------------------------------------------------- tests
@@ -210,25 +237,58 @@ def test_malformed_messages_and_unknown_bones_show_and_the_viewer_keeps_running(
     assert page.page_errors == []
 
 
-def test_a_dropped_server_shows_in_the_overlay_and_the_viewer_reconnects(page):
+def test_the_end_of_a_run_shows_in_the_overlay_and_the_viewer_picks_up_the_next_run(page):
     stream = ControlledStream()
     port = stream.server.port
     try:
         _open(page, stream.url)
         viewer = "window.bodyformerViewer"
-        stream.stop()
-        page.wait_for_function(f"['disconnected', 'reconnecting'].includes({viewer}.state)", timeout=10_000)
-        assert "connection lost" in page.inner_text("#warning")
+        stream.stop()                   # the server closes each client with 1001 "the pose stream ended"
+        page.wait_for_function(f"{viewer}.state === 'ended'", timeout=10_000)
         rendered = page.evaluate(f"{viewer}.framesRendered")
         page.wait_for_function(f"{viewer}.framesRendered > {rendered + 5}", timeout=10_000)
+        time.sleep(4.5)                 # a refused try (every 4 s) while the server is gone: still the end
+        assert page.inner_text("#state") == "ended"
+        assert "the pose stream ended" in page.inner_text("#warning")
+        assert not any("connection lost" in w["text"] for w in page.evaluate(f"{viewer}.warnings"))
         stream = ControlledStream(port)
         received = page.evaluate(f"{viewer}.posesReceived")
         page.wait_for_function(f"{viewer}.state === 'connected' && {viewer}.posesReceived > {received + 3}",
                                timeout=15_000)
         assert page.inner_text("#state") == "connected"
+        assert page.inner_text("#warning") == ""
         assert page.page_errors == []
     finally:
         stream.stop()
+
+
+def test_a_lost_connection_shows_in_the_overlay_until_the_viewer_is_back(page, controlled_stream):
+    _open(page, controlled_stream.url)
+    viewer = "window.bodyformerViewer"
+    controlled_stream.drop_connections()            # no close frame: a lost connection, not the end
+    page.wait_for_function(f"{viewer}.warnings.some(w => w.text.includes('connection lost'))", timeout=10_000)
+    received = page.evaluate(f"{viewer}.posesReceived")
+    page.wait_for_function(f"{viewer}.state === 'connected' && {viewer}.posesReceived > {received + 3}",
+                           timeout=15_000)
+    assert page.inner_text("#state") == "connected"
+    assert "connection lost" not in page.inner_text("#warning"), "the warning must go once reconnected"
+    assert page.page_errors == []
+
+
+def test_a_silent_connection_is_closed_and_reopened(page, controlled_stream):
+    _open(page, controlled_stream.url)
+    viewer = "window.bodyformerViewer"
+    controlled_stream.silent = True                  # open, but nothing comes (a server gone without a FIN)
+    started = time.monotonic()
+    page.wait_for_function(f"{viewer}.warnings.some(w => w.text.includes('no message from the server'))",
+                           timeout=15_000)
+    assert time.monotonic() - started > 3.0, "closed before about 5 s of silence"
+    controlled_stream.silent = False
+    received = page.evaluate(f"{viewer}.posesReceived")
+    page.wait_for_function(f"{viewer}.state === 'connected' && {viewer}.posesReceived > {received + 3}",
+                           timeout=15_000)
+    assert "no message from the server" not in page.inner_text("#warning")
+    assert page.page_errors == []
 
 
 def test_a_vrm_avatar_takes_the_streamed_rotations(page, controlled_stream, tmp_path):
@@ -236,21 +296,17 @@ def test_a_vrm_avatar_takes_the_streamed_rotations(page, controlled_stream, tmp_
     elbow = axis_angle_quat((0.0, 1.0, 0.0), math.radians(-40))
     controlled_stream.hold = {"leftUpperArm": arm, "leftLowerArm": elbow}
     vrm1, vrm0 = build_vrm("1.0"), build_vrm("0.0")
-    page.route(lambda url: urllib.parse.urlsplit(url).path == "/test-avatar.vrm",
-               lambda route: route.fulfill(body=vrm1, content_type="model/gltf-binary"))
+    _serve_vrm(page, "/test-avatar.vrm", vrm1)
     _open(page, controlled_stream.url + "?vrm=/test-avatar.vrm")
     viewer = "window.bodyformerViewer"
     page.wait_for_function(f"{viewer}.avatarKind === 'vrm1'", timeout=15_000)
     assert "VRM" in page.inner_text("#avatar")
 
     def bone(name, raw=False):
-        return page.evaluate(f"{viewer}.{'rawBoneQuaternion' if raw else 'boneQuaternion'}('{name}')")
+        return _bone(page, name, raw)
 
     def wait_bone(name, target):
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and not _quat_close(bone(name), target):
-            time.sleep(0.05)
-        return bone(name)
+        return _wait_bone(page, name, target)
 
     assert _quat_close(wait_bone("leftUpperArm", arm), arm)
     assert _quat_close(wait_bone("leftLowerArm", elbow), elbow)
@@ -278,6 +334,67 @@ def test_a_vrm_avatar_takes_the_streamed_rotations(page, controlled_stream, tmp_
     assert _quat_close(wait_bone("leftUpperArm", mirrored), mirrored)
     _wait_frames(page)
     page.screenshot(path=str(tmp_path / "vrm0.png"))
+    assert page.page_errors == []
+
+
+def test_a_vrm_without_a_chest_or_a_shoulder_turns_the_bones_below_by_their_rotations(page, controlled_stream):
+    chest = axis_angle_quat((0.0, 0.0, 1.0), math.radians(20))
+    neck = axis_angle_quat((1.0, 0.0, 0.0), math.radians(15))
+    shoulder = axis_angle_quat((0.0, 1.0, 0.0), math.radians(-25))
+    arm = axis_angle_quat((0.0, 0.0, 1.0), math.radians(-55))
+    controlled_stream.hold = {"chest": chest, "neck": neck, "leftShoulder": shoulder, "leftUpperArm": arm}
+    _serve_vrm(page, "/no-chest.vrm", build_vrm("1.0", omit=("chest", "leftShoulder")))
+    _open(page, controlled_stream.url + "?vrm=/no-chest.vrm")
+    page.wait_for_function("window.bodyformerViewer.avatarKind === 'vrm1'", timeout=15_000)
+    assert _bone(page, "chest") is None and _bone(page, "leftShoulder") is None
+    # each bone the avatar has below a missing one takes q_missing * q_own (rightShoulder: identity)
+    for name, target in (("neck", quat_mul(chest, neck)), ("rightShoulder", chest),
+                         ("leftUpperArm", quat_mul(quat_mul(chest, shoulder), arm))):
+        assert _quat_close(_wait_bone(page, name, target), target), name
+    assert page.page_errors == []
+
+
+def test_a_new_hello_puts_the_bones_it_no_longer_sends_back_to_rest(page, controlled_stream):
+    elbow = axis_angle_quat((0.0, 1.0, 0.0), math.radians(-40))
+    controlled_stream.hold = {"leftLowerArm": elbow}
+    _serve_vrm(page, "/test-avatar.vrm", build_vrm("1.0"))
+    _open(page, controlled_stream.url + "?vrm=/test-avatar.vrm")
+    page.wait_for_function("window.bodyformerViewer.avatarKind === 'vrm1'", timeout=15_000)
+    assert _quat_close(_wait_bone(page, "leftLowerArm", elbow), elbow)
+    controlled_stream.drop = {"leftLowerArm"}       # a new skeleton without it...
+    controlled_stream.extra.append(synthetic_hello())     # ...announced by a new hello
+    rest = (0.0, 0.0, 0.0, 1.0)
+    assert _quat_close(_wait_bone(page, "leftLowerArm", rest), rest), "the bone kept the old stream's pose"
+    assert page.page_errors == []
+
+
+def test_only_the_latest_vrm_load_replaces_the_avatar_and_a_picked_file_is_released(page, controlled_stream,
+                                                                                    tmp_path):
+    page.add_init_script("""
+        window.fileUrls = []; window.revokedUrls = [];
+        const create = URL.createObjectURL.bind(URL), revoke = URL.revokeObjectURL.bind(URL);
+        URL.createObjectURL = (o) => { const u = create(o); if (o instanceof File) fileUrls.push(u); return u; };
+        URL.revokeObjectURL = (u) => { revokedUrls.push(u); revoke(u); };
+    """)
+    slow = []                                           # the first load's request, answered last
+    page.route(lambda url: urllib.parse.urlsplit(url).path == "/slow.vrm", lambda route: slow.append(route))
+    _open(page, controlled_stream.url)
+    viewer = "window.bodyformerViewer"
+    page.evaluate(f"() => {{ window.slowLoad = {viewer}.loadVrm('/slow.vrm'); }}")
+    deadline = time.monotonic() + 10
+    while not slow and time.monotonic() < deadline:
+        page.wait_for_timeout(50)
+    assert slow, "the slow load did not start"
+    path = tmp_path / "picked-0x.vrm"
+    path.write_bytes(build_vrm("0.0"))
+    page.set_input_files("#vrm-file", str(path))        # a later load, which finishes first
+    page.wait_for_function(f"{viewer}.avatarKind === 'vrm0'", timeout=15_000)
+    page.wait_for_function("fileUrls.length === 1 && revokedUrls.includes(fileUrls[0])", timeout=5_000)
+    slow[0].fulfill(body=build_vrm("1.0"), content_type="model/gltf-binary")
+    assert page.evaluate("window.slowLoad") is False
+    _wait_frames(page)
+    assert page.evaluate(f"{viewer}.avatarKind") == "vrm0", "an older load replaced the newer avatar"
+    assert "0.x" in page.inner_text("#avatar")
     assert page.page_errors == []
 
 
@@ -313,8 +430,11 @@ def _box_mesh(start: np.ndarray, end: np.ndarray, half_width: float) -> tuple[np
     return np.asarray(positions, np.float32), np.asarray(normals, np.float32)
 
 
-def build_vrm(spec_version: str = "1.0") -> bytes:
-    """A .vrm (glTF binary) with a box per bone and the VRMC_vrm (1.0) or VRM (0.x) humanoid extension."""
+def build_vrm(spec_version: str = "1.0", omit: tuple[str, ...] = ()) -> bytes:
+    """A .vrm (glTF binary) with a box per bone and the VRMC_vrm (1.0) or VRM (0.x) humanoid extension.
+
+    omit: bones left out of the humanoid (their nodes stay, as plain nodes): an avatar that lacks them.
+    """
     mirror = np.array([-1.0, 1.0, -1.0]) if spec_version.startswith("0") else np.ones(3)  # 0.x faces -Z
     names = [b for b, _, _ in VRM_SKELETON]
     children = {b: [c for c, p, _ in VRM_SKELETON if p == b] for b in names}
@@ -361,7 +481,7 @@ def build_vrm(spec_version: str = "1.0") -> bytes:
                      "sexualUssageName": "Disallow", "commercialUssageName": "Disallow",
                      "licenseName": "CC0"},
             "humanoid": {"humanBones": [{"bone": b, "node": i, "useDefaultValues": True}
-                                        for i, b in enumerate(names)]},
+                                        for i, b in enumerate(names) if b not in omit]},
             "firstPerson": {"firstPersonBone": names.index("head"), "meshAnnotations": []},
             "blendShapeMaster": {"blendShapeGroups": []},
             "secondaryAnimation": {"boneGroups": [], "colliderGroups": []},
@@ -373,7 +493,7 @@ def build_vrm(spec_version: str = "1.0") -> bytes:
             "meta": {"name": "bodyformer test avatar", "version": "1", "authors": ["bodyformer tests"],
                      "licenseUrl": "https://vrm.dev/licenses/1.0/", "avatarPermission": "onlyAuthor",
                      "commercialUsage": "personalNonProfit", "allowRedistribution": False},
-            "humanoid": {"humanBones": {b: {"node": i} for i, b in enumerate(names)}}}}
+            "humanoid": {"humanBones": {b: {"node": i} for i, b in enumerate(names) if b not in omit}}}}
     json_chunk = json.dumps(gltf, separators=(",", ":")).encode()
     json_chunk += b" " * (-len(json_chunk) % 4)
     binary += b"\x00" * (-len(binary) % 4)

@@ -75,7 +75,7 @@ function onHello(msg) {
   if (procedural) procedural.dispose();
   procedural = new ProceduralAvatar(msg);
   scene.add(procedural.group);
-  if (vrmAvatar) vrmAvatar.resetRoot();
+  if (vrmAvatar) vrmAvatar.resetPose();
   showAvatar();
 }
 
@@ -123,30 +123,47 @@ function handleText(text) {
   }
 }
 
-function setState(state) {
+const STALL_MS = 5000;        // the server sends 20 poses and a stats message a second
+const CONNECTION_LINES = {
+  lost: 'server connection lost: reconnecting',
+  stalled: `no message from the server for ${STALL_MS / 1000} s: reconnecting`,
+  ended: 'the pose stream ended: waiting for the next run',
+};
+
+function setState(state, detail = {}) {
   viewer.state = state;
   overlay.setState(state);
-  if (state === 'disconnected') overlay.warn('server connection lost: reconnecting');
+  if (state === 'connected') overlay.clear(...Object.values(CONNECTION_LINES));
+  else if (state === 'ended') overlay.note(CONNECTION_LINES.ended);
+  else if (state === 'disconnected') overlay.warn(CONNECTION_LINES[detail.stalled ? 'stalled' : 'lost']);
 }
 
-// ---- avatars from files
+// ---- avatars from files: the latest load wins, whichever finishes first
+let vrmLoads = 0;
 async function useVrm(url, label) {
+  const load = ++vrmLoads;
   overlay.setAvatar(`loading ${label}…`);
   try {
     const avatar = await loadVrm(url);
+    if (load !== vrmLoads) {        // a later load has started: it replaces the avatar, not this one
+      avatar.dispose();
+      return false;
+    }
     if (vrmAvatar) vrmAvatar.dispose();
     vrmAvatar = avatar;
     scene.add(avatar.group);
   } catch (e) {
     overlay.warn(`could not load VRM ${label}: ${e.message || e}`, e);
   }
-  showAvatar();
-  return Boolean(vrmAvatar);
+  if (load === vrmLoads) showAvatar();
+  return load === vrmLoads && Boolean(vrmAvatar);
 }
 
 document.getElementById('vrm-file').addEventListener('change', (event) => {
   const file = event.target.files && event.target.files[0];
-  if (file) useVrm(URL.createObjectURL(file), file.name);
+  if (!file) return;
+  const url = URL.createObjectURL(file);
+  useVrm(url, file.name).finally(() => URL.revokeObjectURL(url));   // the loaded VRM no longer needs it
 });
 if (params.get('vrm')) useVrm(params.get('vrm'), params.get('vrm'));
 
@@ -175,7 +192,7 @@ requestAnimationFrame(frame);
 window.addEventListener('error', (e) => overlay.warn(`script error: ${e.message}`));
 window.addEventListener('unhandledrejection', (e) => overlay.warn(`script error: ${e.reason}`));
 
-new StreamClient(wsUrl, { onText: handleText, onState: setState }).start();
+new StreamClient(wsUrl, { onText: handleText, onState: setState, stallMs: STALL_MS }).start();
 showAvatar();
 
 // ---- test hook

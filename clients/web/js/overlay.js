@@ -1,6 +1,7 @@
 // The status overlay: connection state, speaking mode, latency and underruns (from `stats`), the
 // avatar in use, and the last problem seen (malformed message, unknown bone, lost server), which also
-// goes to the console. Text only; the page keeps running whatever is shown here.
+// goes to the console, or a note (the end of a run). Text only; the page keeps running whatever is
+// shown here.
 
 const $ = (id) => document.getElementById(id);
 
@@ -13,6 +14,7 @@ export class Overlay {
     this.underrunsEl = $('underruns');
     this.avatarEl = $('avatar');
     this.warningEl = $('warning');
+    this.lineText = null;        // the warning or note on the last line, without ⚠ and count
   }
 
   setState(state) {
@@ -46,6 +48,22 @@ export class Overlay {
       console.warn(`bodyformer viewer: ${text}`, detail === undefined ? '' : detail);
     }
     const w = last || this.warnings[this.warnings.length - 1];
-    this.warningEl.textContent = `⚠ ${w.text}${w.count > 1 ? ` (×${w.count})` : ''}`;
+    this._line(text, `⚠ ${w.text}${w.count > 1 ? ` (×${w.count})` : ''}`);
+  }
+
+  // News rather than a problem: shown on the same line, without ⚠ or a count.
+  note(text) {
+    if (this.lineText !== text) console.info(`bodyformer viewer: ${text}`);
+    this._line(text, text);
+  }
+
+  // Empty the last line if it shows one of these texts (a lost connection that is back).
+  clear(...texts) {
+    if (texts.includes(this.lineText)) this._line(null, '');
+  }
+
+  _line(text, shown) {
+    this.lineText = text;
+    this.warningEl.textContent = shown;
   }
 }

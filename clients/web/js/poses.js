@@ -1,5 +1,6 @@
 // Pose timing for the viewer: a small jitter buffer that turns 20 Hz pose messages into a smooth
-// display-rate playhead, and the quaternion maths to blend between two poses.
+// display-rate playhead, and the quaternion maths to blend between two poses and to pass the rotation
+// of a bone an avatar lacks on to the bones below it.
 //
 // Timeline: each pose has a frame number k; its local due time is base + k * period, where base is the
 // smallest (arrival - k * period) over the last `window` arrivals (the least-delayed pose defines the
@@ -86,4 +87,33 @@ export function slerp(a, b, t) {
 
 export function lerp3(a, b, t) {
   return [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t];
+}
+
+// a * b (b applied first), quaternions [x, y, z, w]
+export function quatMultiply(a, b) {
+  const [ax, ay, az, aw] = a;
+  const [bx, by, bz, bw] = b;
+  return [aw * bx + ax * bw + ay * bz - az * by,
+    aw * by - ax * bz + ay * bw + az * bx,
+    aw * bz + ax * by - ay * bx + az * bw,
+    aw * bw - ax * bx - ay * by - az * bz];
+}
+
+// The rotations to give an avatar that lacks some of the streamed bones (chest, upperChest, neck and
+// the shoulders are optional in VRM): the rotation of a missing bone M is folded into each bone C below
+// it that the avatar has, q_C' = q_M * q_C, so C and everything under it still turn by the right
+// amount. Exact for normalized bones (identity rests, world-aligned frames), whose rest offsets do not
+// rotate. rotations: {bone: [x,y,z,w]}; present: a Set of the avatar's bones; parentOf: {bone: parent
+// bone or null} (three-vrm's VRMHumanBoneParentMap). Returns {bone: [x,y,z,w]} for present bones only:
+// those streamed, and those below a streamed missing bone.
+export function foldMissingBones(rotations, present, parentOf) {
+  const out = {};
+  for (const bone of present) {
+    let q = rotations[bone] || null;
+    for (let p = parentOf[bone]; p && !present.has(p); p = parentOf[p]) {
+      if (rotations[p]) q = q ? quatMultiply(rotations[p], q) : rotations[p];
+    }
+    if (q) out[bone] = q;
+  }
+  return out;
 }

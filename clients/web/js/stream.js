@@ -78,16 +78,36 @@ export function withPageToken(url, pageSearch = typeof location === 'undefined' 
   }
 }
 
-// Connection states shown in the overlay: "connected", "disconnected", "reconnecting".
+// The close code the server ends a run with (reason "the pose stream ended"); any other close, or none
+// (1006), is a lost connection.
+export const STREAM_ENDED = 1001;
+
+// The state a close leaves the client in: "ended" when the server ended the run, and for each failed
+// try after that until a connection opens again (the server is simply not back yet); otherwise
+// "disconnected" (the connection was lost, or the server cannot be reached).
+export function closeState(code, opened, ended) {
+  if (code === STREAM_ENDED) return 'ended';
+  return ended && !opened ? 'ended' : 'disconnected';
+}
+
+// Connection states shown in the overlay: "connected", "disconnected" (lost; onState's detail has
+// stalled: true when it went silent), "reconnecting", "ended" (the run ended; the client keeps trying,
+// every endedRetryMs, so the next run is picked up). An open connection with no message for stallMs
+// after the first one is closed and counts as lost: a server that went away without a FIN or RST.
 export class StreamClient {
-  constructor(url, { onText, onState, minBackoffMs = 250, maxBackoffMs = 4000 } = {}) {
+  constructor(url, { onText, onState, minBackoffMs = 250, maxBackoffMs = 4000, endedRetryMs = 4000,
+    stallMs = 5000 } = {}) {
     this.url = withPageToken(url);
     this.onText = onText;
     this.onState = onState;
     this.minBackoffMs = minBackoffMs;
     this.maxBackoffMs = maxBackoffMs;
+    this.endedRetryMs = endedRetryMs;
+    this.stallMs = stallMs;
     this.backoffMs = minBackoffMs;
+    this.ended = false;
     this.socket = null;
+    this.stallTimer = null;
   }
 
   start() {
@@ -104,23 +124,53 @@ export class StreamClient {
       return;
     }
     this.socket = socket;
+    let opened = false;
     socket.onopen = () => {
+      opened = true;
+      this.ended = false;
       this.backoffMs = this.minBackoffMs;
       this.onState('connected');
     };
-    socket.onmessage = (event) => this.onText(event.data);
-    socket.onclose = () => {
+    socket.onmessage = (event) => {
       if (this.socket !== socket) return;
-      this.onState('disconnected');
-      this._retry();
+      this._watch(socket);
+      this.onText(event.data);
+    };
+    socket.onclose = (event) => {
+      if (this.socket !== socket) return;
+      const code = event ? event.code : undefined;
+      this._closed(closeState(code, opened, this.ended), { code, reason: event ? event.reason : '' });
     };
   }
 
+  // (Re)start the silence timer: one per client, restarted by each message.
+  _watch(socket) {
+    clearTimeout(this.stallTimer);
+    this.stallTimer = setTimeout(() => {
+      this.stallTimer = null;
+      if (this.socket !== socket) return;
+      socket.close();        // its close event comes late, if at all, and is ignored (see onclose)
+      this._closed('disconnected', { stalled: true });
+    }, this.stallMs);
+  }
+
+  _closed(state, detail) {
+    clearTimeout(this.stallTimer);
+    this.stallTimer = null;
+    this.socket = null;
+    this.ended = state === 'ended';
+    this.onState(state, detail);
+    this._retry();
+  }
+
   _retry() {
-    const wait = this.backoffMs;
-    this.backoffMs = Math.min(this.backoffMs * 2, this.maxBackoffMs);
+    let wait = this.endedRetryMs;
+    if (!this.ended) {
+      wait = this.backoffMs;
+      this.backoffMs = Math.min(this.backoffMs * 2, this.maxBackoffMs);
+    }
     setTimeout(() => {
-      this.onState('reconnecting');
+      if (!this.ended) this.onState('reconnecting');
       this._connect();
     }, wait);
   }

@@ -5,11 +5,14 @@
 // VRM 0.x models face -Z: VRMUtils.rotateVRM0 turns them around, and their normalized rotations are
 // mirrored through that turn, (x, y, z, w) -> (-x, y, -z, w). Root motion: the change of `root` since
 // the first pose moves the normalized hips.
+// A streamed bone the avatar lacks (chest, upperChest, neck, shoulders are optional) passes its
+// rotation on to the avatar's bones below it (foldMissingBones). A new hello resets the pose, so
+// bones the new stream no longer sends go back to the rest pose instead of staying frozen.
 
 import * as THREE from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
-import { VRMHumanBoneList, VRMLoaderPlugin, VRMUtils } from '@pixiv/three-vrm';
-import { lerp3, slerp } from './poses.js';
+import { VRMHumanBoneList, VRMHumanBoneParentMap, VRMLoaderPlugin, VRMUtils } from '@pixiv/three-vrm';
+import { foldMissingBones, lerp3, slerp } from './poses.js';
 
 export const VRM_BONE_NAMES = new Set(VRMHumanBoneList);
 
@@ -34,26 +37,32 @@ export class VrmAvatar {
     const hips = vrm.humanoid.getNormalizedBoneNode('hips');
     this.hipsRest = hips ? hips.position.clone() : null;
     this.rootRef = null;
+    this.bones = new Set(VRMHumanBoneList.filter((name) => vrm.humanoid.getNormalizedBoneNode(name)));
   }
 
-  resetRoot() {
+  // A new stream (hello): back to the rest pose (every normalized bone at identity, the hips at their
+  // rest position), and root motion measured from its first pose.
+  resetPose() {
+    this.vrm.humanoid.resetNormalizedPose();
+    const hips = this.vrm.humanoid.getNormalizedBoneNode('hips');
+    if (hips && this.hipsRest) hips.position.copy(this.hipsRest);
     this.rootRef = null;
   }
 
   // Blend the humanoid rotations of pose messages a -> b by t. Returns the bone names that are not
-  // VRM humanoid bones at all (the caller reports them); bones this avatar lacks are skipped quietly.
+  // VRM humanoid bones at all (the caller reports them); a bone this avatar lacks passes its rotation
+  // on to its bones below (before the VRM 0.x mirror).
   applyPose(a, b, t) {
     const unknown = [];
     const ha = a.humanoid || {};
     const hb = b.humanoid || {};
+    const blended = {};
     for (const [name, qb] of Object.entries(hb)) {
-      if (!VRM_BONE_NAMES.has(name)) {
-        unknown.push(name);
-        continue;
-      }
+      if (VRM_BONE_NAMES.has(name)) blended[name] = slerp(ha[name] || qb, qb, t);
+      else unknown.push(name);
+    }
+    for (const [name, q] of Object.entries(foldMissingBones(blended, this.bones, VRMHumanBoneParentMap))) {
       const node = this.vrm.humanoid.getNormalizedBoneNode(name);
-      if (!node) continue;
-      const q = slerp(ha[name] || qb, qb, t);
       if (this.isVrm0) node.quaternion.set(-q[0], q[1], -q[2], q[3]);
       else node.quaternion.set(q[0], q[1], q[2], q[3]);
     }
