@@ -354,7 +354,11 @@ class Engine:
             return
         t0 = time.monotonic()
         said = False
+        next_stats = t0
         while not self._stop_requested.is_set():
+            if time.monotonic() >= next_stats:         # viewers hear from the server while it waits
+                self._publish_stats()                  # (one silent for 5 s is taken for stalled)
+                next_stats += STATS_INTERVAL_NS / 1e9
             self._take_words()                         # "ready", or the child's error as a UserError
             if self.asr.ready or self.asr.ended:       # ended: _take_words said so
                 break

@@ -639,3 +639,30 @@ def test_a_recogniser_that_skipped_audio_is_named_in_the_summary():
     slow = format_summary(_summary(asr={**asr, "dropped_s": 4.8}))
     assert "skipped 4.8 s" in slow and "too slow for it beside the model" in slow
     assert "skipped" not in format_summary(_summary(asr={**asr, "dropped_s": 0.0}))
+
+
+def test_viewers_hear_stats_while_a_wav_replay_waits_for_the_recogniser(tiny_dataset, tiny_checkpoint, tmp_path):
+    """The viewer reopens a connection silent for 5 s; a replay waiting 10-15 s for Whisper to load
+    must not look stalled: the server sends its stats each second meanwhile."""
+    import websockets.sync.client
+
+    from bodyformer.realtime.engine import Engine, LiveOptions
+
+    port = free_port()
+    engine = Engine(LiveOptions(input=str(_seconds_of(tiny_dataset, tmp_path, 1.0)), checkpoint=str(tiny_checkpoint),
+                                asr="none", vmc=None, ws=f"127.0.0.1:{port}", quiet=True))
+    kinds = []
+    try:
+        engine.setup()
+        engine.asr = _SlowToLoadAsr(polls=50)            # ~2.5 s of waiting at 50 ms a poll
+        runner = threading.Thread(target=engine.run, daemon=True)
+        with websockets.sync.client.connect(f"ws://127.0.0.1:{port}/") as ws:
+            runner.start()
+            deadline = time.monotonic() + 30
+            while "pose" not in kinds and time.monotonic() < deadline:
+                kinds.append(json.loads(ws.recv(timeout=10))["type"])
+        runner.join(30)
+    finally:
+        engine.close()
+    before_poses = kinds[:kinds.index("pose")]
+    assert before_poses[0] == "hello" and before_poses.count("stats") >= 2, kinds[:10]
