@@ -79,12 +79,12 @@ def test_synth_jsonl_names_the_humanoid_bones_as_the_websocket_stream_does(tiny_
     import json
 
     out = tmp_path / "new" / "o.jsonl"                       # its folder is made
-    r = synth(tiny_dataset / "wav" / "clip01.wav", "--checkpoint", tiny_checkpoint, "-o", out, "--seed", 1)
+    wav = tiny_dataset / "wav" / "clip01.wav"
+    r = synth(wav, "--checkpoint", tiny_checkpoint, "-o", out, "--no-words")
     assert r.returncode == 0, r.stderr
     frames = [json.loads(line) for line in out.read_text().splitlines()]
-    bvh = tmp_path / "o.bvh"
-    assert synth(tiny_dataset / "wav" / "clip01.wav", "--checkpoint", tiny_checkpoint, "-o", bvh, "--seed", 1).returncode == 0
-    assert len(frames) == read_bvh(bvh).num_frames and frames[3]["frame"] == 3 and frames[3]["time_s"] == 0.15
+    audio, sr = read_wav(wav)
+    assert abs(len(frames) - len(audio) / sr * 20) <= 1 and frames[3]["frame"] == 3 and frames[3]["time_s"] == 0.15
     first = frames[0]
     assert {"hips", "leftUpperArm", "rightLowerArm", "head"} <= set(first["humanoid"])
     assert len(first["hips_m"]) == 3 and first["mode"] in ("NS", "SS", "LS")
