@@ -24,7 +24,6 @@ import struct
 from pathlib import Path
 
 import numpy as np
-from scipy.signal import firwin, resample_poly
 
 from bodyformer.model.errors import FormatError, UserError
 from bodyformer.model.files import atomic_output
@@ -150,6 +149,8 @@ def _design_filter(up: int, down: int) -> np.ndarray:
     """The low-pass FIR scipy's resample_poly designs by default (Kaiser, beta 5), unscaled."""
     max_rate = max(up, down)
     half_len = 10 * max_rate
+    from scipy.signal import firwin     # here, not at import: scipy.signal costs ~80 MB of memory
+
     return firwin(2 * half_len + 1, 1.0 / max_rate, window=("kaiser", 5.0))
 
 
@@ -164,6 +165,8 @@ def resample(audio: np.ndarray, sr_from: int, sr_to: int) -> np.ndarray:
         return audio.astype(np.float32)
     if audio.size == 0:
         return np.zeros(0, np.float32)
+    from scipy.signal import resample_poly
+
     out = resample_poly(audio, up, down, window=_design_filter(up, down))
     return out.astype(np.float32)
 
