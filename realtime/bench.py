@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from bodyformer.model.errors import UserError
-from bodyformer.model.files import json_text, write_json_atomic
+from bodyformer.model.files import json_text, plain_json, write_json_atomic
 from bodyformer.realtime.bench_viewers import Viewers
 from bodyformer.realtime.histogram import Histogram
 from bodyformer.realtime.process_stats import (cpu_time_s, machine_info, process_start_monotonic_ns,
@@ -194,17 +194,6 @@ class TenthsLatency:
 def _r(x, digits: int = 3):
     x = float(x)
     return round(x, digits) if np.isfinite(x) else None
-
-
-def _clean(obj):
-    """NaN -> None, recursively (JSON has no NaN)."""
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    return obj
 
 
 def _command() -> str:
@@ -441,7 +430,7 @@ def bench_live(args, seconds: float, n_clients: int, n_stalled: int, kind: str) 
     })
     order = ["bench", "e2e_latency_ms", "vmc", "jitter_ms", "underruns", "stages_ms", "rtf_model",
              "cpu_percent", "rss_mb", "first_pose_s"]
-    return _clean({**{k: result[k] for k in order if k in result}, **result})
+    return plain_json({**{k: result[k] for k in order if k in result}, **result})
 
 
 def _run_measured(engine, viewers: Viewers, timer: StageTimer, kind: str, progress=None) -> dict:
@@ -559,7 +548,7 @@ def _stop_on_sigterm(engine) -> None:
 def _write_progress(path, engine, samples: list[dict], kind: str, tenths: TenthsLatency) -> None:
     """A snapshot of a run still going (read while a long soak runs)."""
     asr = engine.asr
-    write_json_atomic(path, _clean({
+    write_json_atomic(path, plain_json({
         "bench": kind, "finished": False, "command": _command(), "audio_s": round(engine.audio_s, 1),
         "frames_sent": engine.ws_stats.sent, "underruns": engine.ws_stats.underruns,
         "vmc_underruns": engine.vmc_stats.underruns, "e2e_latency_ms": histogram_stats_ms(engine.ws_stats.latency),
@@ -678,7 +667,7 @@ def bench_compute(checkpoint=None, frames: int = 400, input_wav=DEMO_WAV) -> dic
     per_s_p50 = {k: _r(stages[k]["p50"] * MODEL_FPS / 1e3, 4) for k in stages if stages[k]["p50"] is not None}
     model_keys = ("features", "encoder", "decoder_step")
     per_s_p50["model_thread_total"] = _r(sum(per_s_p50.get(k, 0) for k in model_keys), 4)
-    return _clean({
+    return plain_json({
         "bench": "compute", "command": _command(), "model": source, "checkpoint": str(path) if source ==
         "checkpoint" else None, "config": ckpt.config.to_dict(), "frames_timed": n,
         "decoder_self_cache_frames": int(cache_frames + 1), "torch_threads": torch.get_num_threads(),
